@@ -1,0 +1,482 @@
+"""V-Simba's actor, categorical critic and policy (paper, section 4.3 "Predictor"; spec, "Predictor heads"
+and "Who trains what").
+
+One features extractor (the V-Simba encoder for images) is shared by the actor and the critic and trained
+by the critic loss alone: it sits in the critic's optimizer, never in the actor's, and the actor only ever
+sees detached features. SB3's ``share_features_extractor=True`` does the opposite (the actor loss trains
+the shared extractor), so this policy builds its own sharing instead of using that flag. The target network
+is a copy of the critic *head* (action embedding, trunk and output layer); there is no target encoder.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_vsimba.distributional import expected_value, make_support
+from sb3_vsimba.torch_layers import (
+    ResidualMLP,
+    SimbaStateExtractor,
+    VSimbaCombinedExtractor,
+    VSimbaEncoder,
+    make_layer_norm,
+    orthogonal_init,
+    shift_and_l2_normalize,
+)
+
+#: Bounds of the actor's log standard deviation (spec, "Predictor heads").
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+
+CRITIC_TYPES = ("categorical", "mse")
+
+
+class VSimbaActor(BasePolicy):
+    """The V-Simba actor: ``ResidualMLP(features_dim, 128, 1 block)`` and a tanh-squashed Gaussian whose
+    log-std is squashed into ``[-10, 2]`` (spec, "Predictor heads"). Deterministic actions are ``tanh(mean)``.
+
+    :param observation_space: observation space
+    :param action_space: a ``Box`` action space
+    :param features_extractor: the shared encoder (its output is detached here)
+    :param features_dim: its output width
+    :param hidden_dim: trunk width (128, paper Table 3)
+    :param num_blocks: residual blocks (1, paper Table 3)
+    :param use_layer_norm: keep the LayerNorms (Table 1 (a))
+    :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
+    :param use_residual: keep the skip connections (Table 1 (d))
+    :param normalize_images: divide uint8 images by 255 (SB3's preprocessing)
+    """
+
+    action_space: spaces.Box
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        hidden_dim: int = 128,
+        num_blocks: int = 1,
+        use_layer_norm: bool = True,
+        layer_norm_affine: bool = True,
+        use_residual: bool = True,
+        normalize_images: bool = True,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor=features_extractor,
+            normalize_images=normalize_images,
+            squash_output=True,
+        )
+        self.features_dim = features_dim
+        self.hidden_dim, self.num_blocks = hidden_dim, num_blocks
+        self.use_layer_norm, self.layer_norm_affine, self.use_residual = (
+            use_layer_norm,
+            layer_norm_affine,
+            use_residual,
+        )
+        action_dim = get_action_dim(action_space)
+        self.trunk = ResidualMLP(features_dim, hidden_dim, num_blocks, use_layer_norm, layer_norm_affine, use_residual)
+        self.mu = nn.Linear(hidden_dim, action_dim)
+        self.log_std = nn.Linear(hidden_dim, action_dim)
+        self.action_dist = SquashedDiagGaussianDistribution(action_dim)
+        for module in (self.trunk, self.mu, self.log_std):
+            module.apply(orthogonal_init)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            features_extractor=self.features_extractor,
+            features_dim=self.features_dim,
+            hidden_dim=self.hidden_dim,
+            num_blocks=self.num_blocks,
+            use_layer_norm=self.use_layer_norm,
+            layer_norm_affine=self.layer_norm_affine,
+            use_residual=self.use_residual,
+        )
+        return data
+
+    def dist_params(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and bounded log-std of the pre-tanh Gaussian: ``log_std = min + (max - min) (tanh(raw) + 1) / 2``."""
+        latent = self.trunk(features)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (th.tanh(self.log_std(latent)) + 1.0)
+        return self.mu(latent), log_std
+
+    def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Sample squashed actions and their log-probabilities (tanh-corrected) from encoder features."""
+        mean, log_std = self.dist_params(features.detach())
+        return self.action_dist.log_prob_from_params(mean, log_std)
+
+    def _features(self, obs: PyTorchObs) -> th.Tensor:
+        return self.extract_features(obs, self.features_extractor).detach()
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        mean, log_std = self.dist_params(self._features(obs))
+        return self.action_dist.actions_from_params(mean, log_std, deterministic=deterministic)
+
+    def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        return self.action_log_prob_from_features(self._features(obs))
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self(observation, deterministic)
+
+
+class CriticHead(nn.Module):
+    """One critic head on encoder features: the action's shift-and-L2-norm embedding
+    ``LN(Linear(A + 1 -> 128)(shift_l2(a)))``, concatenated after the image features, then
+    ``ResidualMLP(features_dim + 128, 512, 2 blocks)`` and ``Linear(512 -> n_outputs)`` (101 logits, or 1 for
+    the scalar critic).
+
+    :param features_dim: encoder output width
+    :param action_dim: action dimension ``A``
+    :param n_outputs: logits per head
+    :param hidden_dim: trunk width (512, paper Table 3)
+    :param num_blocks: residual blocks (2, paper Table 3)
+    :param action_embed_dim: action embedding width (128, paper Table 3)
+    :param use_layer_norm: keep the LayerNorms (Table 1 (a))
+    :param input_normalization: keep the action embedding's LayerNorm (Table 1 (b))
+    :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
+    :param use_residual: keep the skip connections (Table 1 (d))
+    """
+
+    def __init__(
+        self,
+        features_dim: int,
+        action_dim: int,
+        n_outputs: int,
+        hidden_dim: int = 512,
+        num_blocks: int = 2,
+        action_embed_dim: int = 128,
+        use_layer_norm: bool = True,
+        input_normalization: bool = True,
+        layer_norm_affine: bool = True,
+        use_residual: bool = True,
+    ):
+        super().__init__()
+        self.action_embed = nn.Sequential(
+            nn.Linear(action_dim + 1, action_embed_dim),
+            make_layer_norm(action_embed_dim, use_layer_norm and input_normalization, layer_norm_affine),
+        )
+        self.trunk = ResidualMLP(
+            features_dim + action_embed_dim,
+            hidden_dim,
+            num_blocks,
+            use_layer_norm,
+            layer_norm_affine,
+            use_residual,
+        )
+        self.out = nn.Linear(hidden_dim, n_outputs)
+        self.apply(orthogonal_init)
+
+    def forward(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        embedding = self.action_embed(shift_and_l2_normalize(actions))
+        return self.out(self.trunk(th.cat([features, embedding], dim=1)))
+
+
+class VSimbaQNetworks(nn.Module):
+    """The critic heads acting on features (the part that has a target copy).
+
+    ``forward`` gives stacked outputs ``(n_critics, B, n_outputs)``; :meth:`q_values` their expected values
+    ``(n_critics, B)`` (the mean over the support for the categorical critic, the output itself for the
+    scalar one).
+
+    :param features_dim: encoder output width
+    :param action_dim: action dimension
+    :param n_critics: number of heads (1 in V-Simba; 2 gives clipped double Q)
+    :param critic_type: ``"categorical"`` (101-atom distribution) or ``"mse"`` (scalar regression, Table 1 (f))
+    :param n_atoms: atoms of the support (101)
+    :param v_min: lower bound of the support (-5)
+    :param v_max: upper bound of the support (5)
+    :param head_kwargs: keyword arguments of each :class:`CriticHead`
+    """
+
+    def __init__(
+        self,
+        features_dim: int,
+        action_dim: int,
+        n_critics: int = 1,
+        critic_type: str = "categorical",
+        n_atoms: int = 101,
+        v_min: float = -5.0,
+        v_max: float = 5.0,
+        **head_kwargs,
+    ):
+        super().__init__()
+        if critic_type not in CRITIC_TYPES:
+            raise ValueError(f"critic_type must be one of {CRITIC_TYPES}, got {critic_type!r}.")
+        if n_critics < 1:
+            raise ValueError(f"n_critics must be at least 1, got {n_critics}.")
+        self.critic_type = critic_type
+        n_outputs = n_atoms if critic_type == "categorical" else 1
+        self.heads = nn.ModuleList(
+            CriticHead(features_dim, action_dim, n_outputs, **head_kwargs) for _ in range(n_critics)
+        )
+        self.register_buffer("support", make_support(n_atoms, v_min, v_max))
+
+    @property
+    def categorical(self) -> bool:
+        return self.critic_type == "categorical"
+
+    def forward(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        return th.stack([head(features, actions) for head in self.heads])
+
+    def q_values(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        return self.expected(self(features, actions))
+
+    def expected(self, outputs: th.Tensor) -> th.Tensor:
+        """Expected values ``(..., B)`` of head outputs ``(..., B, n_outputs)``."""
+        return expected_value(outputs, self.support) if self.categorical else outputs.squeeze(-1)
+
+
+class VSimbaCritic(BaseModel):
+    """The critic: the shared encoder followed by :class:`VSimbaQNetworks`. Called on ``(obs, actions)`` it
+    returns one ``(B, 1)`` expected Q-value per head, like SB3's ``ContinuousCritic``.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param features_extractor: the shared encoder (trained through this critic)
+    :param q_networks: the heads
+    :param normalize_images: divide uint8 images by 255 (SB3's preprocessing)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        features_extractor: BaseFeaturesExtractor,
+        q_networks: VSimbaQNetworks,
+        normalize_images: bool = True,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor=features_extractor,
+            normalize_images=normalize_images,
+        )
+        self.q_networks = q_networks
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        features = self.extract_features(obs, self.features_extractor)
+        return tuple(q.unsqueeze(-1) for q in self.q_networks.q_values(features, actions))
+
+    def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        return self(obs, actions)[0]
+
+
+#: Keyword arguments of the policy that also configure the features extractor when it accepts them.
+_SHARED_ABLATIONS = ("use_layer_norm", "input_normalization", "layer_norm_affine", "use_residual")
+
+
+class VSimbaPolicy(BasePolicy):
+    """Actor and categorical critic of V-Simba around one shared features extractor.
+
+    All switches of the paper's ablation study (Table 1) are constructor arguments (pass them through
+    ``policy_kwargs``): ``use_layer_norm=False`` (a), ``input_normalization=False`` (b),
+    ``layer_norm_affine=False`` (c), ``use_residual=False`` (d), ``critic_type="mse"`` (f); weight decay (e)
+    is ``optimizer_kwargs=dict(weight_decay=0.0)`` and reward scaling (g) is an environment wrapper
+    (``make_vsimba_env(..., reward_scaling=False)``). The layer switches reach the features extractor too
+    when its constructor takes them (all V-Simba extractors do).
+
+    :param observation_space: observation space
+    :param action_space: a ``Box`` action space
+    :param lr_schedule: learning-rate schedule (constant 1e-4 in the paper)
+    :param actor_hidden_dim: actor trunk width (128)
+    :param actor_num_blocks: actor residual blocks (1)
+    :param critic_hidden_dim: critic trunk width (512)
+    :param critic_num_blocks: critic residual blocks (2)
+    :param action_embed_dim: critic action embedding width (128)
+    :param n_critics: critic heads (1; 2 is clipped double Q: the target uses the head with the lower expected
+        Q, the actor the minimum)
+    :param critic_type: ``"categorical"`` or ``"mse"`` (Table 1 (f))
+    :param n_atoms: atoms of the return support (101)
+    :param v_min: lower bound of the support (-5)
+    :param v_max: upper bound of the support (5)
+    :param use_layer_norm: keep all LayerNorms (Table 1 (a))
+    :param input_normalization: keep the image-input and action-input LayerNorms (Table 1 (b))
+    :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
+    :param use_residual: keep all skip connections (Table 1 (d))
+    :param features_extractor_class: the shared extractor (``VSimbaEncoder`` for ``CnnPolicy``)
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: divide uint8 images by 255; set False for images that are already scaled floats
+    :param optimizer_class: optimiser of actor, critic + encoder and temperature (AdamW)
+    :param optimizer_kwargs: its keyword arguments (weight decay 1e-2 and eps 1e-8 by default)
+    :param use_sde: not supported (V-Simba explores with the squashed Gaussian)
+    """
+
+    actor: VSimbaActor
+    critic: VSimbaCritic
+    critic_target: VSimbaQNetworks
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        actor_hidden_dim: int = 128,
+        actor_num_blocks: int = 1,
+        critic_hidden_dim: int = 512,
+        critic_num_blocks: int = 2,
+        action_embed_dim: int = 128,
+        n_critics: int = 1,
+        critic_type: str = "categorical",
+        n_atoms: int = 101,
+        v_min: float = -5.0,
+        v_max: float = 5.0,
+        use_layer_norm: bool = True,
+        input_normalization: bool = True,
+        layer_norm_affine: bool = True,
+        use_residual: bool = True,
+        features_extractor_class: type[BaseFeaturesExtractor] = VSimbaEncoder,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        use_sde: bool = False,
+    ):
+        if use_sde:
+            raise ValueError("VSimbaPolicy does not support gSDE (use_sde=True); V-Simba uses a squashed Gaussian.")
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"VSimbaPolicy needs a continuous Box action space, got {action_space}.")
+        if optimizer_kwargs is None:
+            optimizer_kwargs = dict(weight_decay=1e-2, betas=(0.9, 0.999), eps=1e-8)
+        self.ablations = dict(
+            use_layer_norm=use_layer_norm,
+            input_normalization=input_normalization,
+            layer_norm_affine=layer_norm_affine,
+            use_residual=use_residual,
+        )
+        accepted = inspect.signature(features_extractor_class).parameters
+        extractor_kwargs = {k: v for k, v in self.ablations.items() if k in accepted}
+        if "normalized_image" in accepted:
+            extractor_kwargs["normalized_image"] = not normalize_images
+        extractor_kwargs.update(features_extractor_kwargs or {})
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+            normalize_images=normalize_images,
+        )
+        self.actor_kwargs = dict(hidden_dim=actor_hidden_dim, num_blocks=actor_num_blocks)
+        self.q_networks_kwargs = dict(
+            n_critics=n_critics,
+            critic_type=critic_type,
+            n_atoms=n_atoms,
+            v_min=v_min,
+            v_max=v_max,
+            hidden_dim=critic_hidden_dim,
+            num_blocks=critic_num_blocks,
+            action_embed_dim=action_embed_dim,
+        )
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        encoder = self.make_features_extractor()
+        action_dim = get_action_dim(self.action_space)
+        self.actor = VSimbaActor(
+            self.observation_space,
+            self.action_space,
+            encoder,
+            encoder.features_dim,
+            normalize_images=self.normalize_images,
+            use_layer_norm=self.ablations["use_layer_norm"],
+            layer_norm_affine=self.ablations["layer_norm_affine"],
+            use_residual=self.ablations["use_residual"],
+            **self.actor_kwargs,
+        ).to(self.device)
+        q_networks = VSimbaQNetworks(encoder.features_dim, action_dim, **self.q_networks_kwargs, **self.ablations)
+        self.critic = VSimbaCritic(
+            self.observation_space,
+            self.action_space,
+            encoder,
+            q_networks,
+            normalize_images=self.normalize_images,
+        ).to(self.device)
+        self.critic_target = copy.deepcopy(self.critic.q_networks)
+        self.critic_target.requires_grad_(False)
+        self.critic_target.train(False)
+        self.actor.optimizer = self.optimizer_class(self.actor_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.critic.optimizer = self.optimizer_class(
+            self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )  # type: ignore[call-arg]
+
+    @property
+    def encoder(self) -> BaseFeaturesExtractor:
+        """The features extractor shared by actor and critic."""
+        return self.critic.features_extractor
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """The actor's own parameters: everything of the actor except the shared encoder."""
+        encoder_params = {id(p) for p in self.encoder.parameters()}
+        return [p for p in self.actor.parameters() if id(p) not in encoder_params]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            lr_schedule=self._dummy_schedule,
+            actor_hidden_dim=self.actor_kwargs["hidden_dim"],
+            actor_num_blocks=self.actor_kwargs["num_blocks"],
+            critic_hidden_dim=self.q_networks_kwargs["hidden_dim"],
+            critic_num_blocks=self.q_networks_kwargs["num_blocks"],
+            action_embed_dim=self.q_networks_kwargs["action_embed_dim"],
+            n_critics=self.q_networks_kwargs["n_critics"],
+            critic_type=self.q_networks_kwargs["critic_type"],
+            n_atoms=self.q_networks_kwargs["n_atoms"],
+            v_min=self.q_networks_kwargs["v_min"],
+            v_max=self.q_networks_kwargs["v_max"],
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            features_extractor_class=self.features_extractor_class,
+            features_extractor_kwargs=self.features_extractor_kwargs,
+            **self.ablations,
+        )
+        return data
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self.actor(observation, deterministic)
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.actor.set_training_mode(mode)
+        self.critic.set_training_mode(mode)
+        self.training = mode
+
+
+class CnnPolicy(VSimbaPolicy):
+    """:class:`VSimbaPolicy` with the V-Simba image encoder (the paper's agent)."""
+
+    def __init__(self, *args, features_extractor_class: type[BaseFeaturesExtractor] = VSimbaEncoder, **kwargs):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MlpPolicy(VSimbaPolicy):
+    """:class:`VSimbaPolicy` on vector observations: running-statistics normalisation and shift-and-L2-norm
+    (SimbaV2's state input) instead of the image encoder."""
+
+    def __init__(self, *args, features_extractor_class: type[BaseFeaturesExtractor] = SimbaStateExtractor, **kwargs):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MultiInputPolicy(VSimbaPolicy):
+    """:class:`VSimbaPolicy` on ``Dict`` observations: a V-Simba encoder per image key, the vector keys
+    normalised as in :class:`MlpPolicy`."""
+
+    def __init__(
+        self, *args, features_extractor_class: type[BaseFeaturesExtractor] = VSimbaCombinedExtractor, **kwargs
+    ):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)

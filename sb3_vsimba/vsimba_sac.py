@@ -1,0 +1,299 @@
+"""VSimbaSAC: SB3's SAC with the V-Simba networks, categorical critic and update (paper, sections 3.3 and 4;
+spec, "Who trains what", "Losses", "Optimiser", "Data")."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import obs_as_tensor
+from torch.nn import functional as F
+
+from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.distributional import categorical_loss, categorical_td_target
+from sb3_vsimba.policies import (
+    CnnPolicy,
+    MlpPolicy,
+    MultiInputPolicy,
+    VSimbaActor,
+    VSimbaCritic,
+    VSimbaPolicy,
+    VSimbaQNetworks,
+)
+
+SelfVSimbaSAC = TypeVar("SelfVSimbaSAC", bound="VSimbaSAC")
+
+
+class VSimbaSAC(SAC):
+    """Soft Actor-Critic with the V-Simba architecture (Lee et al., "V-Simba").
+
+    The defaults are the paper's hyperparameters (Table 3; spec): AdamW with learning rate 1e-4 and weight
+    decay 1e-2 on every parameter (log-temperature included), batch 256, a 1M buffer, ``tau = 5e-3``,
+    3-step returns, one gradient step per environment step after 5,000 uniformly random steps, initial
+    temperature 0.01, target entropy ``-|A| / 2`` and a single categorical critic.
+
+    One gradient step (:meth:`train`), on one batch whose observations are randomly shifted (DrQ):
+
+    1. actor: ``mean(alpha * log pi(a|s) - Q(s, a))`` on detached encoder features;
+    2. temperature: ``alpha * (H - H_target)`` with the actor's entropy ``H`` as a constant;
+    3. critic + encoder: cross-entropy to the C51-projected soft TD target, built with the *new* actor and
+       temperature, the online encoder (no gradient) at ``s'`` and the target critic head;
+    4. Polyak update of the target critic head.
+
+    Differences from SB3's ``SAC`` that users can see: the temperature loss (SB3 uses
+    ``-log_alpha * (log_pi + H_target)``), the update order (SB3 updates the critic before the actor),
+    ``target_entropy="auto"`` means ``-|A| / 2``, gSDE is not supported, and ``Dict`` observations fall back to
+    1-step returns (SB3 has no n-step buffer for them).
+
+    :param policy: ``"CnnPolicy"``, ``"MlpPolicy"``, ``"MultiInputPolicy"`` or a :class:`VSimbaPolicy` class
+    :param env: the environment (or its gymnasium id)
+    :param learning_rate: learning rate of all optimisers (1e-4), or a schedule
+    :param buffer_size: replay capacity in transitions (1M)
+    :param learning_starts: uniformly random steps before learning (5,000)
+    :param batch_size: minibatch size (256)
+    :param tau: Polyak coefficient of the target critic head (5e-3)
+    :param gamma: discount; the paper sets it with :func:`sb3_vsimba.heuristic_discount` per suite
+    :param train_freq: update the model every ``train_freq`` steps
+    :param gradient_steps: gradient steps per update (1: update-to-data ratio 1)
+    :param action_noise: optional exploration noise
+    :param replay_buffer_class: replay buffer class (SB3's choice when ``None``)
+    :param replay_buffer_kwargs: its keyword arguments
+    :param optimize_memory_usage: SB3's memory-saving buffer variant
+    :param n_steps: TD steps (3)
+    :param ent_coef: ``"auto_<init>"`` to learn the temperature from ``init`` (``"auto_0.01"``), or a float
+    :param target_update_interval: gradient steps between target updates (1)
+    :param target_entropy: ``"auto"`` for ``-|A| / 2``, or a float
+    :param image_pad: random-shift range in pixels (4; 0 disables augmentation)
+    :param stats_window_size: episodes averaged in the rollout logs
+    :param tensorboard_log: tensorboard log folder
+    :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches)
+    :param verbose: verbosity level
+    :param seed: random seed
+    :param device: torch device
+    :param _init_setup_model: build the networks at construction
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "CnnPolicy": CnnPolicy,
+        "MlpPolicy": MlpPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: VSimbaPolicy
+    actor: VSimbaActor
+    critic: VSimbaCritic
+    critic_target: VSimbaQNetworks
+
+    def __init__(
+        self,
+        policy: str | type[VSimbaPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 5_000,
+        batch_size: int = 256,
+        tau: float = 5e-3,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 3,
+        ent_coef: str | float = "auto_0.01",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        image_pad: int = 4,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        self.image_pad = image_pad
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        if self.target_entropy == "auto":
+            self.target_entropy = -0.5 * float(np.prod(self.action_space.shape))
+        if isinstance(self.observation_space, spaces.Dict) and self.replay_buffer_class is None and self.n_steps > 1:
+            warnings.warn(
+                f"SB3 has no n-step replay buffer for Dict observations: using 1-step returns instead of "
+                f"n_steps={self.n_steps}.",
+                stacklevel=2,
+            )
+            self.n_steps = 1
+        super()._setup_model()
+        if self.ent_coef_optimizer is not None:
+            # The paper optimises the temperature like every other parameter (AdamW, weight decay included).
+            self.ent_coef_optimizer = self.policy.optimizer_class(
+                [self.log_ent_coef], lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
+            )  # type: ignore[call-arg]
+
+    def _augment(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor | dict[str, th.Tensor]:
+        """Random-shift every image of an observation batch (uint8, before any float conversion)."""
+        if self.image_pad <= 0:
+            return obs
+        if isinstance(obs, dict):
+            return {k: random_shift(v, self.image_pad) if v.dim() == 4 else v for k, v in obs.items()}
+        return random_shift(obs, self.image_pad) if obs.dim() == 4 else obs
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+
+        actor_params = self.actor.optimizer.param_groups[0]["params"]
+        encoder = self.critic.features_extractor
+        q_networks = self.critic.q_networks
+        logs: dict[str, list[th.Tensor]] = {
+            k: [] for k in ("actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean")
+        }
+        if self.ent_coef_optimizer is not None:
+            logs["ent_coef_loss"] = []
+
+        for gradient_step in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            discounts = data.discounts if data.discounts is not None else th.full_like(data.rewards, self.gamma)
+            features = self.critic.extract_features(self._augment(data.observations), encoder)
+            with th.no_grad():
+                next_features = self.critic.extract_features(self._augment(data.next_observations), encoder)
+
+            # 1. Actor, on detached features; only the actor's weights get gradients.
+            alpha = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+            actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
+            q_pi = q_networks.q_values(features.detach(), actions_pi).min(dim=0).values
+            actor_loss = (alpha * log_prob - q_pi).mean()
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward(inputs=actor_params)
+            self.actor.optimizer.step()
+
+            # 2. Temperature: alpha * (H - H_target), the entropy H a constant from the actor step.
+            entropy = -log_prob.detach().mean()
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef_loss = (th.exp(self.log_ent_coef) * (entropy - self.target_entropy)).sum()
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+                logs["ent_coef_loss"].append(ent_coef_loss.detach())
+                alpha = th.exp(self.log_ent_coef.detach())
+
+            # 3. Critic and encoder, towards the target of the new actor and temperature.
+            with th.no_grad():
+                next_actions, next_log_prob = self.actor.action_log_prob_from_features(next_features)
+                next_outputs = self.critic_target(next_features, next_actions)
+                entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
+                if q_networks.categorical:
+                    # Clipped double Q on distributions: the head with the lower expected value, per sample.
+                    lowest = self.critic_target.expected(next_outputs).argmin(dim=0)
+                    next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
+                    target = categorical_td_target(
+                        data.rewards,
+                        discounts,
+                        data.dones,
+                        F.softmax(next_logits, dim=-1),
+                        entropy_bonus,
+                        q_networks.support,
+                    )
+                else:
+                    next_q = self.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
+                    target = data.rewards + discounts * (1.0 - data.dones) * (next_q + entropy_bonus)
+            outputs = q_networks(features, data.actions)
+            if q_networks.categorical:
+                critic_loss = sum(categorical_loss(logits, target) for logits in outputs)
+            else:
+                critic_loss = sum(F.mse_loss(q, target) for q in outputs)
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()  # type: ignore[union-attr]
+            self.critic.optimizer.step()
+
+            # 4. Target critic head.
+            if gradient_step % self.target_update_interval == 0:
+                with th.no_grad():
+                    th._foreach_lerp_(list(self.critic_target.parameters()), list(q_networks.parameters()), self.tau)
+
+            logs["actor_loss"].append(actor_loss.detach())
+            logs["critic_loss"].append(critic_loss.detach())  # type: ignore[union-attr]
+            logs["ent_coef"].append(alpha.reshape(()))
+            logs["entropy"].append(entropy)
+            logs["q_mean"].append(q_pi.detach().mean())
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        # One host synchronisation per train() call, for all logged scalars together.
+        means = th.stack([th.stack(v).float().mean() for v in logs.values()]).cpu().tolist()
+        for key, value in zip(logs, means, strict=True):
+            self.logger.record(f"train/{key}", value)
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # SimbaV2 normalises state inputs with running statistics of the collected observations.
+        update_statistics = getattr(self.critic.features_extractor, "update_statistics", None)
+        if update_statistics is not None:
+            update_statistics(obs_as_tensor(new_obs, self.device))
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def learn(
+        self: SelfVSimbaSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "VSimbaSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfVSimbaSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

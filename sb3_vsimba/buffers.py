@@ -1,0 +1,438 @@
+"""Replay memory that keeps each frame of frame-stacked observations once (spec "Replay memory", issue 3).
+
+SB3's ``ReplayBuffer`` stores every stacked observation twice (``obs`` and ``next_obs``): 500k transitions
+of ``(9, 84, 84)`` uint8 take 63.5 GB, and its ``optimize_memory_usage`` cannot be combined with timeout
+handling or with ``NStepReplayBuffer``. :class:`FrameStackReplayBuffer` stores one frame per transition (the
+newest frame of ``next_obs``) plus the frames of each episode's first observation, and rebuilds both stacks
+at sample time.
+"""
+
+import math
+import warnings
+from collections import deque
+from typing import Any
+
+import numpy as np
+import psutil
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, NStepReplayBuffer
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.vec_env import VecNormalize
+
+Storage = np.ndarray | th.Tensor
+
+
+def _allocate(shape: tuple[int, ...], dtype: np.dtype, device: th.device | None) -> Storage:
+    """
+    Zero-filled storage: a NumPy array (``device=None``) or a tensor on ``device``.
+
+    ``np.zeros`` maps untouched pages lazily, so host memory is only used as the buffer fills; a CPU tensor
+    shares such an array instead of zero-filling (and touching) every page as ``th.zeros`` would.
+    """
+    host = np.zeros(shape, dtype=dtype)
+    if device is None:
+        return host
+    if device.type == "cpu":
+        return th.from_numpy(host)
+    return th.zeros(shape, dtype=th.from_numpy(host[:0]).dtype, device=device)
+
+
+def _indices(storage: Storage, *indices: np.ndarray) -> tuple[np.ndarray | th.Tensor, ...]:
+    """Index arrays in the form ``storage`` accepts (only these small integer arrays cross to the device)."""
+    if isinstance(storage, th.Tensor):
+        return tuple(th.as_tensor(index, device=storage.device) for index in indices)
+    return indices
+
+
+def _values(storage: Storage, values: np.ndarray) -> np.ndarray | th.Tensor:
+    """``values`` in the form ``storage`` accepts for an assignment."""
+    if isinstance(storage, th.Tensor):
+        return th.as_tensor(values).to(storage.device)
+    return values
+
+
+class EpisodeStartFrames:
+    """
+    The frames of each episode's first observation, in a FIFO ring addressed by absolute ids.
+
+    The first observation of an episode is the only one whose frames are not the newest frame of some
+    transition's ``next_obs``: it holds the reset frame and whatever padding the frame stacker used (zeros for
+    SB3's ``VecFrameStack``, copies of the reset frame for DMC). Each distinct non-zero frame is kept once, so
+    both of those paddings cost one frame per episode. Episodes leave the buffer in the order they entered it,
+    so their frames are released first in, first out. When episodes are so short that the ring is full, it
+    grows (with a warning) rather than drop frames that live transitions still need.
+
+    :param capacity: Initial number of frames
+    :param frame_shape: Shape of one frame
+    :param dtype: Frame dtype
+    :param device: ``None`` for NumPy storage, else the torch device holding the frames
+    """
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], dtype: np.dtype, device: th.device | None) -> None:
+        self.frame_shape = frame_shape
+        self.dtype = dtype
+        self.device = device
+        self.frames = _allocate((capacity, *frame_shape), dtype, device)
+        self.head = 0  # id of the next frame stored
+        self.tail = 0  # id of the oldest frame still referenced
+        # (add step from which an episode's frames are unused, head after they were stored)
+        self._expiry: deque[tuple[int, int]] = deque()
+
+    @property
+    def capacity(self) -> int:
+        return self.frames.shape[0]
+
+    def push(self, frames: np.ndarray, expires_at: int) -> int:
+        """
+        Store ``frames`` (``(k, *frame_shape)``, ``k >= 1``).
+
+        :param frames: The frames to store
+        :param expires_at: The add step from which no transition in the buffer refers to them
+        :return: The id of the first stored frame; the others follow consecutively
+        """
+        if self.head + len(frames) - self.tail > self.capacity:
+            self._grow(max(2 * self.capacity, self.head + len(frames) - self.tail))
+        ids = np.arange(self.head, self.head + len(frames))
+        (rows,) = _indices(self.frames, ids % self.capacity)
+        self.frames[rows] = _values(self.frames, frames)
+        first = self.head
+        self.head += len(frames)
+        self._expiry.append((expires_at, self.head))
+        return first
+
+    def expire(self, step: int) -> None:
+        """Release the frames of the episodes that no transition refers to from add step ``step`` on."""
+        while self._expiry and self._expiry[0][0] <= step:
+            self.tail = self._expiry.popleft()[1]
+
+    def gather(self, ids: np.ndarray) -> Storage:
+        """The frames with the given ids; id ``-1`` stands for an all-zero frame."""
+        rows, zero = _indices(self.frames, ids % self.capacity, ids < 0)
+        frames = self.frames[rows]
+        frames[zero] = 0
+        return frames
+
+    def _grow(self, capacity: int) -> None:
+        frame_bytes = math.prod(self.frame_shape) * self.dtype.itemsize
+        warnings.warn(
+            f"FrameStackReplayBuffer: episodes are short for the buffer size, the episode-start frame store "
+            f"grows from {self.capacity} to {capacity} frames ({capacity * frame_bytes / 1e9:.2f} GB), beyond "
+            "the memory estimated at construction."
+        )
+        live = np.arange(self.tail, self.head)
+        frames = _allocate((capacity, *self.frame_shape), self.dtype, self.device)
+        new_rows, old_rows = _indices(frames, live % capacity, live % self.capacity)
+        frames[new_rows] = self.frames[old_rows]
+        self.frames = frames
+
+
+class FrameStackView:
+    """
+    Read-only stand-in for ``ReplayBuffer.observations`` / ``next_observations``.
+
+    ``view[slots, envs]`` rebuilds the stacks of those transitions, so SB3's
+    ``NStepReplayBuffer._get_samples`` (n-step windows, write-head cut, reward scaling) runs unchanged on a
+    :class:`FrameStackReplayBuffer`.
+
+    :param buffer: The buffer whose frames are read
+    :param offset: 0 for observations, 1 for next observations (stacks one frame later)
+    """
+
+    def __init__(self, buffer: "FrameStackReplayBuffer", offset: int) -> None:
+        self.buffer = buffer
+        self.offset = offset
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self.buffer.buffer_size, self.buffer.n_envs, *self.buffer.obs_shape)
+
+    def __getitem__(self, key: tuple[Any, Any]) -> Storage:
+        if not (isinstance(key, tuple) and len(key) == 2):
+            raise IndexError(
+                f"Index a FrameStackView with (slot indices, env indices), as ReplayBuffer does; got {key!r}"
+            )
+        slots, envs = np.broadcast_arrays(np.asarray(key[0]), np.asarray(key[1]))
+        stacks = self.buffer._stacks(slots.ravel(), envs.ravel(), self.offset)
+        return stacks.reshape(*slots.shape, *self.buffer.obs_shape)
+
+
+class FrameStackReplayBuffer(NStepReplayBuffer):
+    """
+    n-step replay buffer for frame-stacked observations that stores each frame once (spec "Replay memory").
+
+    Sampling has exactly the semantics of SB3's ``NStepReplayBuffer`` (whose ``_get_samples`` it reuses):
+    ``R_n = sum_k gamma^k r_k`` cut at the first termination or truncation, ``discounts`` =
+    ``gamma^(steps used)``, ``dones`` = termination at the window end, windows never cross an episode boundary
+    or the write head, and the env's ``VecNormalize`` (or ``VecReturnScaling``) scales the raw stored rewards
+    at sampling time, per step before summing.
+
+    Storage per transition is the newest frame of ``next_obs``; the frames of an episode's first observation
+    go to :class:`EpisodeStartFrames`. ``add`` checks that ``next_obs`` is ``obs`` shifted by one frame and
+    that an episode's observation continues the previous ``next_obs``, so what the buffer rebuilds is exactly
+    what the policy saw, padding included. An observation that does not continue an episode left open (the
+    env was reset without ``done``, e.g. by a new ``learn()`` call after ``load_replay_buffer``) closes that
+    episode as truncated, so n-step windows never run from one episode into the next (like HER's
+    ``truncate_last_trajectory``).
+
+    :param buffer_size: Max number of transitions (over all envs)
+    :param observation_space: The stacked observation space, e.g. ``(9, 84, 84)`` for 3 RGB frames
+    :param action_space: Action space
+    :param device: PyTorch device of the sampled batches
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: Must be ``False``: this buffer already keeps every frame once
+    :param handle_timeout_termination: Treat truncation (``TimeLimit.truncated``) as non-terminal
+    :param n_stack: Number of frames per observation (spec: 3)
+    :param n_steps: Number of steps of the n-step return (spec "Data": 3)
+    :param gamma: Discount of the n-step return
+    :param channels_order: Axis the frames are stacked on, ``"first"`` or ``"last"``; ``None`` detects it
+        as ``VecFrameStack`` does (smallest dimension of an image space, else last)
+    :param storage_device: ``None`` keeps frames in host NumPy arrays; a torch device (e.g. ``"cuda"``) keeps
+        them in tensors there and samples by torch indexing, without host-to-device copies of whole stacks
+    :param check_memory: Raise before allocating if the buffer at full capacity would not fit in the available
+        memory (host RAM, or the storage device's free memory for the frames)
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        n_stack: int = 3,
+        n_steps: int = 3,
+        gamma: float = 0.99,
+        channels_order: str | None = None,
+        storage_device: th.device | str | None = None,
+        check_memory: bool = True,
+    ) -> None:
+        if not isinstance(observation_space, spaces.Box):
+            raise TypeError(f"FrameStackReplayBuffer needs a Box observation space (stacks), got {observation_space}")
+        if optimize_memory_usage:
+            raise ValueError(
+                "FrameStackReplayBuffer already stores every frame once: pass optimize_memory_usage=False "
+                "(SB3's variant cannot be combined with timeout handling or n-step returns)."
+            )
+        if not 1 <= n_stack < 255 or n_steps < 1:
+            raise ValueError(f"Need 1 <= n_stack < 255 and n_steps >= 1, got n_stack={n_stack}, n_steps={n_steps}")
+        # Bypass NStepReplayBuffer/ReplayBuffer.__init__: they allocate full obs and next_obs arrays.
+        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        self.buffer_size = max(buffer_size // n_envs, 1)
+        self.optimize_memory_usage = False
+        self.handle_timeout_termination = handle_timeout_termination
+        self.n_steps = n_steps
+        self.gamma = gamma
+        self.n_stack = n_stack
+        self.channels_first = self._detect_channels_first(observation_space, channels_order)
+
+        stack_axis = 0 if self.channels_first else len(self.obs_shape) - 1
+        if self.obs_shape[stack_axis] % n_stack:
+            raise ValueError(
+                f"The observation shape {self.obs_shape} cannot hold n_stack={n_stack} frames on its "
+                f"{'first' if self.channels_first else 'last'} axis: pass the n_stack and channels_order of "
+                "the frame stacker that produced these observations."
+            )
+        frame_shape = list(self.obs_shape)
+        frame_shape[stack_axis] //= n_stack
+        self.frame_shape = tuple(frame_shape)
+        dtype = np.dtype(observation_space.dtype)
+        self.storage_device = None if storage_device is None else th.device(storage_device)
+        if self.storage_device is not None and self.storage_device.type == "cuda" and not th.cuda.is_available():
+            raise ValueError("storage_device='cuda' was requested but CUDA is not available: use storage_device=None")
+
+        # Frames of the newest B + n_stack steps: the oldest transition's obs needs n_stack frames before it.
+        self._ring_rows = self.buffer_size + n_stack
+        # Enough for episodes of >= 100 transitions (one stored frame each with zero or reset-frame padding).
+        start_capacity = math.ceil(self.buffer_size * n_envs / 100) + n_envs * n_stack
+        action_dtype = np.dtype(self._maybe_cast_dtype(action_space.dtype))
+        if check_memory:
+            frame_bytes = math.prod(self.frame_shape) * dtype.itemsize
+            per_slot = self.action_dim * action_dtype.itemsize + 3 * 4 + 1 + 8 * n_stack
+            self._check_memory(
+                frames=(self._ring_rows * n_envs + start_capacity) * frame_bytes,
+                host=self.buffer_size * n_envs * per_slot + n_envs * (math.prod(self.obs_shape) * dtype.itemsize + 1),
+            )
+
+        self.frames = _allocate((self._ring_rows, n_envs, *self.frame_shape), dtype, self.storage_device)
+        self.start_frames = EpisodeStartFrames(start_capacity, self.frame_shape, dtype, self.storage_device)
+        self.actions = np.zeros((self.buffer_size, n_envs, self.action_dim), dtype=action_dtype)
+        self.rewards = np.zeros((self.buffer_size, n_envs), dtype=np.float32)
+        self.dones = np.zeros((self.buffer_size, n_envs), dtype=np.float32)
+        self.timeouts = np.zeros((self.buffer_size, n_envs), dtype=np.float32)
+        # Position in the episode, capped at n_stack (from there on, stacks need no episode-start frame).
+        self.episode_pos = np.zeros((self.buffer_size, n_envs), dtype=np.uint8)
+        # Per stack position of the episode's first observation: EpisodeStartFrames id, -1 for a zero frame.
+        self.start_ids = np.zeros((self.buffer_size, n_envs, n_stack), dtype=np.int64)
+        self._last_next_obs = np.zeros((n_envs, *self.obs_shape), dtype=dtype)
+        self._episode_open = np.zeros(n_envs, dtype=bool)
+        self._n_added = 0
+
+    @property
+    def observations(self) -> FrameStackView:  # type: ignore[override]
+        return FrameStackView(self, offset=0)
+
+    @property
+    def next_observations(self) -> FrameStackView:  # type: ignore[override]
+        return FrameStackView(self, offset=1)
+
+    @staticmethod
+    def _detect_channels_first(observation_space: spaces.Box, channels_order: str | None) -> bool:
+        if channels_order is None:
+            return is_image_space(observation_space) and is_image_space_channels_first(observation_space)
+        if channels_order not in ("first", "last"):
+            raise ValueError(f"channels_order must be 'first', 'last' or None (auto-detect), got {channels_order!r}")
+        return channels_order == "first"
+
+    def _check_memory(self, frames: int, host: int) -> None:
+        """Raise if ``frames`` bytes (on the storage device) plus ``host`` bytes of RAM do not fit."""
+        needs = [(frames + host, "RAM", psutil.virtual_memory().available)]
+        if self.storage_device is not None and self.storage_device.type == "cuda":
+            needs = [
+                (frames, str(self.storage_device), th.cuda.mem_get_info(self.storage_device)[0]),
+                (host, "RAM", needs[0][2]),
+            ]
+        for needed, where, available in needs:
+            if needed > available:
+                fitting = int(self.buffer_size * self.n_envs * available / needed)
+                raise MemoryError(
+                    f"FrameStackReplayBuffer at full capacity (buffer_size={self.buffer_size * self.n_envs}) "
+                    f"needs {needed} bytes ({needed / 1e9:.2f} GB) of {where}, but only {available} bytes "
+                    f"({available / 1e9:.2f} GB) are available. Use a smaller buffer_size (about {fitting} "
+                    "fits), or pass check_memory=False to allocate anyway (memory is touched as the buffer fills)."
+                )
+
+    def _split(self, stacks: np.ndarray) -> np.ndarray:
+        """``(n_envs, *obs_shape)`` stacks -> ``(n_envs, n_stack, *frame_shape)`` frames, oldest first."""
+        if self.channels_first:
+            return stacks.reshape(len(stacks), self.n_stack, *self.frame_shape)
+        frames = stacks.reshape(len(stacks), *self.obs_shape[:-1], self.n_stack, self.frame_shape[-1])
+        return np.moveaxis(frames, -2, 1)
+
+    def _join(self, frames: Storage) -> Storage:
+        """Inverse of :meth:`_split`."""
+        if not self.channels_first:
+            frames = frames.movedim(1, -2) if isinstance(frames, th.Tensor) else np.moveaxis(frames, 1, -2)
+        return frames.reshape(len(frames), *self.obs_shape)
+
+    def _as_stacks(self, stacks: np.ndarray, name: str) -> np.ndarray:
+        stacks = np.asarray(stacks)
+        if stacks.shape != (self.n_envs, *self.obs_shape):
+            expected = (self.n_envs, *self.obs_shape)
+            raise ValueError(f"{name} has shape {stacks.shape}, expected (n_envs, *obs_shape) = {expected}")
+        return stacks
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        obs = self._as_stacks(obs, "obs")
+        next_obs = self._as_stacks(next_obs, "next_obs")
+        obs_frames, next_frames = self._split(obs), self._split(next_obs)
+        shifted = (obs_frames[:, 1:] == next_frames[:, :-1]).reshape(self.n_envs, -1).all(axis=1)
+        if not shifted.all():
+            raise ValueError(
+                f"next_obs of env {np.flatnonzero(~shifted)[0]} is not obs shifted by one frame: these are not "
+                f"stacks of n_stack={self.n_stack} frames on the {'first' if self.channels_first else 'last'} "
+                "axis. Pass the n_stack and channels_order of the frame stacker (as in VecFrameStack)."
+            )
+
+        step = self._n_added
+        self.start_frames.expire(step)
+        previous = (self.pos - 1) % self.buffer_size
+        continues = self._episode_open & (obs == self._last_next_obs).reshape(self.n_envs, -1).all(axis=1)
+        self.timeouts[previous, self._episode_open & ~continues] = 1.0
+
+        episode_pos = np.where(continues, np.minimum(self.episode_pos[previous].astype(np.int64) + 1, self.n_stack), 0)
+        start_ids = self.start_ids[previous].copy()
+        for env_idx in np.flatnonzero(~continues):
+            start_ids[env_idx] = self._store_episode_start(obs_frames[env_idx], step)
+
+        self.frames[step % self._ring_rows] = _values(self.frames, next_frames[:, -1])
+        self.episode_pos[self.pos] = episode_pos
+        self.start_ids[self.pos] = start_ids
+        self.actions[self.pos] = np.asarray(action).reshape((self.n_envs, self.action_dim))
+        self.rewards[self.pos] = np.asarray(reward)
+        self.dones[self.pos] = np.asarray(done)
+        self.timeouts[self.pos] = 0.0
+        if self.handle_timeout_termination:
+            self.timeouts[self.pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
+
+        self._last_next_obs[...] = next_obs
+        self._episode_open = ~np.asarray(done, dtype=bool).reshape(self.n_envs)
+        self._n_added += 1
+        self.pos += 1
+        if self.pos == self.buffer_size:
+            self.full = True
+            self.pos = 0
+
+    def _store_episode_start(self, frames: np.ndarray, step: int) -> np.ndarray:
+        """Store the distinct non-zero frames of an episode's first observation; return per-position ids."""
+        ids = np.full(self.n_stack, -1, dtype=np.int64)
+        distinct: list[np.ndarray] = []
+        for position, frame in enumerate(frames):
+            if not frame.any():
+                continue
+            match = next((i for i, kept in enumerate(distinct) if np.array_equal(kept, frame)), None)
+            if match is None:
+                distinct.append(frame)
+                match = len(distinct) - 1
+            ids[position] = match
+        if distinct:
+            # Transitions of steps step .. step + n_stack - 1 may refer to these frames; the last of them is
+            # overwritten at step + n_stack - 1 + buffer_size.
+            first = self.start_frames.push(np.stack(distinct), expires_at=step + self.n_stack - 1 + self.buffer_size)
+            ids[ids >= 0] += first
+        return ids
+
+    def _stacks(self, slots: np.ndarray, envs: np.ndarray, offset: int) -> Storage:
+        """
+        Rebuild the stacks of transitions ``(slots, envs)`` (1-D), by vectorised indexing.
+
+        An episode's frames form the sequence ``V = [first observation's n_stack frames, newest frame of each
+        next_obs]``; a transition at episode position ``d`` has ``obs = V[d : d + n]`` and
+        ``next_obs = V[d + 1 : d + 1 + n]``. Positions ``>= n`` are frames of the previous steps in the ring.
+        """
+        steps = self._n_added - 1 - (self.pos - 1 - slots) % self.buffer_size
+        positions = np.arange(self.n_stack) + offset
+        rows, ring_envs = _indices(
+            self.frames, (steps[:, None] + positions - self.n_stack) % self._ring_rows, envs[:, None]
+        )
+        frames = self.frames[rows, ring_envs]
+        in_sequence = self.episode_pos[slots, envs].astype(np.int64)[:, None] + positions
+        sample_idx, stack_idx = np.nonzero(in_sequence < self.n_stack)
+        if len(sample_idx):
+            ids = self.start_ids[slots[sample_idx], envs[sample_idx], in_sequence[sample_idx, stack_idx]]
+            sample_idx, stack_idx = _indices(frames, sample_idx, stack_idx)
+            frames[sample_idx, stack_idx] = self.start_frames.gather(ids)
+        return self._join(frames)
+
+    def reset(self) -> None:
+        super().reset()
+        pool = self.start_frames
+        self.start_frames = EpisodeStartFrames(pool.capacity, pool.frame_shape, pool.dtype, pool.device)
+        self._episode_open[:] = False
+        self._n_added = 0
+
+    @staticmethod
+    def _normalize_obs(obs: Any, env: VecNormalize | None = None) -> Any:
+        if isinstance(obs, th.Tensor):
+            if env is not None and env.norm_obs:
+                raise ValueError(
+                    "Frames kept on a torch storage_device cannot go through VecNormalize's observation "
+                    "normalisation: use VecNormalize(norm_obs=False) (the policy scales pixels itself)."
+                )
+            return obs
+        return BaseBuffer._normalize_obs(obs, env)
+
+    def to_torch(self, array: Storage, copy: bool = True) -> th.Tensor:
+        if isinstance(array, th.Tensor):  # a fresh gather from storage_device frames
+            return array.to(self.device)
+        return super().to_torch(array, copy=copy)

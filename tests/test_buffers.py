@@ -1,0 +1,331 @@
+"""FrameStackReplayBuffer against SB3's NStepReplayBuffer / ReplayBuffer fed the full stacked observations."""
+
+import re
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from gymnasium.wrappers import FrameStackObservation, ReshapeObservation
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack, VecNormalize
+
+from sb3_vsimba import buffers
+from sb3_vsimba.buffers import EpisodeStartFrames, FrameStackReplayBuffer
+
+# Tiny buffers with 1-11 step episodes outgrow the episode-start frame store by design; one test checks the warning.
+pytestmark = pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short")
+
+N_STACK = 3
+FRAME = (3, 12, 10)  # small, with the channel axis the smallest so SB3's channel-order detection sees it
+
+
+class RandomFrames(gym.Env):
+    """
+    Random uint8 frames and rewards. Episode ``i`` lasts ``lengths[i % len(lengths)]`` steps and ends with a
+    termination or, when ``truncate[i % len]``, a truncation.
+    """
+
+    metadata: dict[str, Any] = {}
+
+    def __init__(self, frame_shape: tuple[int, ...], lengths: list[int], truncate: list[bool], seed: int) -> None:
+        self.observation_space = spaces.Box(0, 255, frame_shape, np.uint8)
+        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+        self.lengths, self.truncate = lengths, truncate
+        self.rng = np.random.default_rng(seed)
+        self.episode, self.t = -1, 0
+
+    def _frame(self) -> np.ndarray:
+        return self.rng.integers(0, 256, self.observation_space.shape, dtype=np.uint8)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.episode += 1
+        self.t = 0
+        return self._frame(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.t += 1
+        end = self.t >= self.lengths[self.episode % len(self.lengths)]
+        truncated = end and self.truncate[self.episode % len(self.truncate)]
+        return self._frame(), float(self.rng.normal()), end and not truncated, truncated, {}
+
+
+# Episode lengths per env: shorter than n_stack and n_steps, and longer; ending in termination or truncation.
+SCHEDULES = [([5, 1, 7, 2], [False, True]), ([3, 8, 2], [True, False, False]), ([11, 4], [False, True])]
+
+
+def gym_stacked(
+    frame_shape: tuple[int, ...], padding: str | np.ndarray, n_envs: int = 3, schedules: list = SCHEDULES
+) -> VecEnv:
+    """gymnasium's FrameStackObservation (padding "reset" like DMC, or a constant frame), channels concatenated."""
+
+    def make(i: int) -> Callable[[], gym.Env]:
+        def thunk() -> gym.Env:
+            frames = RandomFrames(frame_shape, *schedules[i], seed=i)
+            env = FrameStackObservation(frames, N_STACK, padding_type=padding)
+            return ReshapeObservation(env, (N_STACK * frame_shape[0], *frame_shape[1:]))
+
+        return thunk
+
+    return DummyVecEnv([make(i) for i in range(n_envs)])
+
+
+def sb3_stacked(frame_shape: tuple[int, ...], channels_order: str, n_envs: int = 3) -> VecEnv:
+    """SB3's VecFrameStack (zero padding)."""
+    venv = DummyVecEnv(
+        [lambda i=i: RandomFrames(frame_shape, *SCHEDULES[i % len(SCHEDULES)], seed=i) for i in range(n_envs)]
+    )
+    return VecFrameStack(venv, N_STACK, channels_order=channels_order)
+
+
+def record(venv: VecEnv, n_steps: int, seed: int = 0) -> list[tuple]:
+    """Transitions as SB3's OffPolicyAlgorithm._store_transition hands them to ``add``."""
+    venv.seed(seed)
+    venv.action_space.seed(seed)
+    obs = venv.reset()
+    transitions = []
+    for _ in range(n_steps):
+        action = np.stack([venv.action_space.sample() for _ in range(venv.num_envs)])
+        new_obs, reward, done, infos = venv.step(action)
+        next_obs = new_obs.copy()
+        for i in np.flatnonzero(done):
+            next_obs[i] = infos[i]["terminal_observation"]
+        transitions.append((obs, next_obs, action, reward, done, infos))
+        obs = new_obs
+    return transitions
+
+
+def make_pair(venv: VecEnv, buffer_size: int, **kwargs: Any) -> tuple[FrameStackReplayBuffer, NStepReplayBuffer]:
+    args = (buffer_size, venv.observation_space, venv.action_space)
+    ours = FrameStackReplayBuffer(*args, n_envs=venv.num_envs, n_stack=N_STACK, n_steps=3, gamma=0.9, **kwargs)
+    reference = NStepReplayBuffer(*args, n_envs=venv.num_envs, n_steps=3, gamma=0.9)
+    return ours, reference
+
+
+def samples_at(buffer: ReplayBuffer, slots: np.ndarray, env: VecNormalize | None, seed: int) -> ReplayBufferSamples:
+    np.random.seed(seed)  # _get_samples draws the env index of each sample
+    return buffer._get_samples(slots, env=env)
+
+
+def assert_same_samples(
+    ours: ReplayBuffer, reference: ReplayBuffer, env: VecNormalize | None = None, seed: int = 0
+) -> None:
+    """Every (slot, env) of the reference, sampled at the same indices from both buffers, is identical."""
+    slots = np.repeat(np.arange(reference.size()), 16 * reference.n_envs)
+    np.random.seed(seed)
+    envs = np.random.randint(0, reference.n_envs, size=slots.shape)
+    assert len(set(zip(slots, envs, strict=True))) == reference.size() * reference.n_envs, "not every pair covered"
+    mine, theirs = samples_at(ours, slots, env, seed), samples_at(reference, slots, env, seed)
+    for name in ReplayBufferSamples._fields:
+        assert th.equal(getattr(mine, name), getattr(theirs, name)), name
+
+
+def fill_and_compare(ours: ReplayBuffer, reference: ReplayBuffer, transitions: list[tuple], **kwargs: Any) -> None:
+    for i, transition in enumerate(transitions):
+        ours.add(*transition)
+        reference.add(*transition)
+        assert_same_samples(ours, reference, seed=i, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "make_venv",
+    [
+        pytest.param(lambda: sb3_stacked(FRAME, "first"), id="VecFrameStack-zeros-first"),
+        pytest.param(lambda: sb3_stacked(FRAME[1:] + FRAME[:1], "last"), id="VecFrameStack-zeros-last"),
+        pytest.param(lambda: gym_stacked(FRAME, "reset"), id="reset-frame-padding"),
+    ],
+)
+def test_matches_nstep_buffer_at_every_step(make_venv: Callable[[], VecEnv]) -> None:
+    """Multi-env trajectory with terminations and truncations; the buffer wraps three times."""
+    venv = make_venv()
+    transitions = record(venv, 75)
+    dones = np.array([t[4] for t in transitions])
+    truncations = np.array([[info["TimeLimit.truncated"] for info in t[5]] for t in transitions])
+    assert truncations.any() and (dones & ~truncations).any()
+    ours, reference = make_pair(venv, buffer_size=60)
+    fill_and_compare(ours, reference, transitions)
+    # Zero and reset-frame padding cost one stored frame per episode: its reset frame.
+    assert ours.start_frames.head == venv.num_envs + dones[:-1].sum()
+
+
+def test_generic_padding_and_short_episodes_grow_the_start_store() -> None:
+    """Padding with an arbitrary constant frame (2 distinct frames per episode start) and a tiny start store."""
+    padding = np.random.default_rng(7).integers(0, 256, FRAME, dtype=np.uint8)
+    venv = gym_stacked(FRAME, padding)
+    ours, reference = make_pair(venv, buffer_size=90)
+    capacity = ours.start_frames.capacity
+    with pytest.warns(UserWarning, match="episode-start frame store grows"):
+        fill_and_compare(ours, reference, record(venv, 80))
+    assert ours.start_frames.capacity > capacity
+
+
+@pytest.mark.parametrize("buffer_size, needed", [(8, 8), (7, 6)])
+def test_start_store_is_released_just_in_time(buffer_size: int, needed: int) -> None:
+    """
+    One env, 3-step episodes padded with a constant frame (2 distinct start frames, pushed at steps 0, 3, 6, ...).
+    An episode's frames are in use until its 3rd transition leaves the buffer, at step start + 2 + buffer_size.
+    With 8 slots the 1st episode's frames are still in use when the 4th episode starts (step 9): 4 episodes,
+    8 frames. With 7 slots they are released at step 9, just before the 4th is stored: 6 frames. ``needed``
+    frames suffice, one fewer must grow the store.
+    """
+    padding = np.random.default_rng(8).integers(0, 256, FRAME, dtype=np.uint8)
+    venv = gym_stacked(FRAME, padding, n_envs=1, schedules=[([3], [False])])
+    transitions = record(venv, 30)
+    for capacity, grows in ((needed, False), (needed - 1, True)):
+        ours, reference = make_pair(venv, buffer_size=buffer_size)
+        ours.start_frames = EpisodeStartFrames(capacity, FRAME, np.dtype(np.uint8), None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            fill_and_compare(ours, reference, transitions)
+        assert any("frame store grows" in str(w.message) for w in caught) == grows
+
+
+def test_channels_order_is_detected_like_vec_frame_stack() -> None:
+    first, last = sb3_stacked(FRAME, None), sb3_stacked(FRAME[1:] + FRAME[:1], None)  # type: ignore[arg-type]
+    assert make_pair(first, 30)[0].channels_first
+    assert not make_pair(last, 30)[0].channels_first
+
+
+def test_reward_scaling_at_sampling_time() -> None:
+    """VecNormalize scales the raw stored rewards per step (clipped) before the n-step sum, as SB3 does."""
+    venv = sb3_stacked(FRAME, "first")
+    ours, reference = make_pair(venv, buffer_size=45)
+    scaler = VecNormalize(venv, norm_obs=False, norm_reward=True, clip_reward=0.6)
+    scaler.ret_rms.var = np.array(0.7)
+    transitions = record(venv, 40)
+    fill_and_compare(ours, reference, transitions, env=scaler)
+    slots = np.arange(ours.size())
+    scaled, raw = samples_at(ours, slots, scaler, 0), samples_at(ours, slots, None, 0)
+    assert not th.allclose(scaled.rewards, raw.rewards)
+    assert scaled.rewards.abs().max() <= 0.6 * (1 + 0.9 + 0.81) + 1e-6
+
+
+def test_torch_storage_matches_numpy_storage() -> None:
+    venv = sb3_stacked(FRAME[1:] + FRAME[:1], "last")
+    transitions = record(venv, 50)
+    host, _ = make_pair(venv, buffer_size=45)
+    tensors, _ = make_pair(venv, buffer_size=45, storage_device="cpu")
+    assert isinstance(tensors.frames, th.Tensor) and isinstance(tensors.start_frames.frames, th.Tensor)
+    fill_and_compare(tensors, host, transitions)
+
+
+def test_save_load_round_trip(tmp_path: Any) -> None:
+    venv = gym_stacked(FRAME, "reset")
+    transitions = record(venv, 70)
+    ours, reference = make_pair(venv, buffer_size=60)
+    for transition in transitions[:40]:
+        ours.add(*transition)
+        reference.add(*transition)
+    save_to_pkl(tmp_path / "ours.pkl", ours)
+    save_to_pkl(tmp_path / "reference.pkl", reference)
+    ours, reference = load_from_pkl(tmp_path / "ours.pkl"), load_from_pkl(tmp_path / "reference.pkl")
+    assert_same_samples(ours, reference)
+    fill_and_compare(ours, reference, transitions[40:])
+    # The pickle holds each frame once: about the arrays' bytes, not obs + next_obs.
+    frame_bytes = ours.frames.nbytes + ours.start_frames.frames.nbytes
+    size = (tmp_path / "ours.pkl").stat().st_size
+    assert frame_bytes < size < 1.1 * frame_bytes + 50_000
+    assert size < 0.6 * (tmp_path / "reference.pkl").stat().st_size
+
+
+class TeedBuffer(FrameStackReplayBuffer):
+    """Also stores every transition in an SB3 ReplayBuffer, the ground truth for the SAC test."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.twin = ReplayBuffer(*args[:3], n_envs=self.n_envs)
+
+    def add(self, *args: Any) -> None:
+        super().add(*args)
+        self.twin.add(*args)
+
+
+def test_sac_save_replay_buffer_and_resume(tmp_path: Any) -> None:
+    """model.save_replay_buffer / load_replay_buffer, then training resumes on a freshly reset env."""
+    venv = gym_stacked(FRAME, "reset", n_envs=2)
+    kwargs = dict(
+        buffer_size=200,
+        replay_buffer_class=TeedBuffer,
+        replay_buffer_kwargs={"n_stack": N_STACK, "n_steps": 3, "gamma": 0.9},
+        gamma=0.9,
+        learning_starts=10,
+        batch_size=8,
+        policy_kwargs={"net_arch": [8]},
+        seed=0,
+    )
+    model = SAC("MlpPolicy", venv, **kwargs)
+    model.learn(30)
+    model.save_replay_buffer(tmp_path / "buffer")
+    saved_size, open_at_save = model.replay_buffer.size(), model.replay_buffer._episode_open.copy()
+    truncated_at_save = model.replay_buffer.timeouts[saved_size - 1].astype(bool)
+    assert (open_at_save & ~truncated_at_save).any()
+    resumed = SAC("MlpPolicy", venv, **kwargs)
+    resumed.load_replay_buffer(tmp_path / "buffer")
+    resumed.learn(30, reset_num_timesteps=False)
+    buffer = resumed.replay_buffer
+    assert isinstance(buffer, TeedBuffer) and buffer.size() == 2 * saved_size
+    # The episodes left open at the save end there as truncated: no n-step window runs into the new episodes.
+    np.testing.assert_array_equal(buffer.timeouts[saved_size - 1].astype(bool), open_at_save | truncated_at_save)
+    slots, envs = np.meshgrid(np.arange(buffer.size()), np.arange(2), indexing="ij")
+    np.testing.assert_array_equal(buffer.observations[slots, envs], buffer.twin.observations[: buffer.size()])
+    np.testing.assert_array_equal(buffer.next_observations[slots, envs], buffer.twin.next_observations[: buffer.size()])
+
+
+def allocated_bytes(buffer: FrameStackReplayBuffer) -> int:
+    """Bytes of every array and tensor the buffer (and its episode-start store) holds."""
+    held = [*vars(buffer).values(), *vars(buffer.start_frames).values()]
+    return sum(a.nbytes for a in held if isinstance(a, np.ndarray | th.Tensor))
+
+
+def test_memory_at_capacity_for_84x84_rgb() -> None:
+    """Allocated bytes per transition <= 1.02 x one frame + action/reward/flag bytes (DMC-length episodes)."""
+    venv = gym_stacked((3, 84, 84), "reset", n_envs=1)
+    venv.envs[0].unwrapped.lengths = [500]
+    ours = FrameStackReplayBuffer(1500, venv.observation_space, venv.action_space, n_stack=N_STACK)
+    for transition in record(venv, 1600):
+        ours.add(*transition)
+    per_transition = allocated_bytes(ours) / 1500
+    assert per_transition <= 1.02 * 3 * 84 * 84 + ours.actions[0, 0].nbytes + 3 * 4
+
+
+def test_memory_check_names_the_numbers_and_the_fix(monkeypatch: pytest.MonkeyPatch) -> None:
+    venv = sb3_stacked(FRAME, "first")
+    unchecked = FrameStackReplayBuffer(300, venv.observation_space, venv.action_space, n_envs=3, check_memory=False)
+    needed = allocated_bytes(unchecked)
+
+    class Memory:
+        available = needed - 1
+
+    monkeypatch.setattr(buffers.psutil, "virtual_memory", Memory)
+    with pytest.raises(MemoryError, match=r"smaller buffer_size .* check_memory=False") as error:
+        FrameStackReplayBuffer(300, venv.observation_space, venv.action_space, n_envs=3)
+    assert re.search(rf"needs {needed} bytes .* only {needed - 1} bytes", str(error.value))
+    Memory.available = needed
+    FrameStackReplayBuffer(300, venv.observation_space, venv.action_space, n_envs=3)
+
+
+def test_bad_input_is_rejected_with_the_fix() -> None:
+    venv = sb3_stacked(FRAME, "first")
+    args = (30, venv.observation_space, venv.action_space)
+    with pytest.raises(ValueError, match="optimize_memory_usage=False"):
+        FrameStackReplayBuffer(*args, n_envs=3, optimize_memory_usage=True)
+    with pytest.raises(ValueError, match="cannot hold n_stack=4"):
+        FrameStackReplayBuffer(*args, n_envs=3, n_stack=4)
+    with pytest.raises(ValueError, match="channels_order must be"):
+        FrameStackReplayBuffer(*args, n_envs=3, channels_order="middle")
+    with pytest.raises(TypeError, match="Box observation space"):
+        FrameStackReplayBuffer(30, spaces.Discrete(4), venv.action_space)
+    with pytest.raises(ValueError, match="cannot hold n_stack=3 frames on its last axis"):
+        FrameStackReplayBuffer(*args, n_envs=3, channels_order="last")
+    with pytest.raises(ValueError, match="not obs shifted by one frame"):
+        FrameStackReplayBuffer(*args, n_envs=3, n_stack=9).add(*record(venv, 1)[0])
+    with pytest.raises(ValueError, match=r"expected \(n_envs, \*obs_shape\)"):
+        FrameStackReplayBuffer(*args, n_envs=2).add(*record(venv, 1)[0])

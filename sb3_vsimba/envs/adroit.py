@@ -1,0 +1,72 @@
+"""Adroit hand pixel tasks (gymnasium-robotics 1.4.2, ``AdroitHand{Door,Hammer,Pen}-v1``; spec, "Environments")."""
+
+import gymnasium as gym
+
+from sb3_vsimba.envs.extras import import_extra
+from sb3_vsimba.envs.registration import ADROIT_TASKS, SUITES, unknown_name_error
+from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
+from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
+
+#: The fixed camera used for all three tasks. Of the two cameras every Adroit model has,
+#: ``vil_camera`` frames the whole table (hand, object and goal: door and handle, hammer and nail
+#: board, pen and target pen); ``fixed`` is a close view from behind the hand that cuts part of
+#: the scene off. A fixed camera keeps the background still, which pixel encoders need.
+DEFAULT_CAMERA = "vil_camera"
+
+
+def make_adroit_env(
+    task: str,
+    sparse: bool = True,
+    image_size: int = 84,
+    camera: int | str = DEFAULT_CAMERA,
+    action_repeat: int = 2,
+    shadows: bool = True,
+    render_mode: str | None = "rgb_array",
+) -> gym.Env:
+    """An Adroit task with pixel observations only (no robot state): ``Box(0, 255, (3, H, W), uint8)``.
+
+    200 simulator steps (100 agent steps) end an episode with ``truncated=True``; the tasks never
+    terminate. With ``sparse=True`` (the paper's setting) the reward is success in {0, 1} per agent
+    step; gymnasium-robotics' own sparse reward (10 on success, -0.1 otherwise) is replaced.
+    ``info["success"]`` is this agent step's success, ``info["is_success"]`` success so far in the
+    episode. Registered as ``vsimba/adroit-<task>[-sparse]-v0``.
+
+    :param task: ``"door"``, ``"hammer"`` or ``"pen"``
+    :param sparse: reward = success (default) instead of gymnasium-robotics' dense reward
+    :param image_size: frame height and width (spec: 84)
+    :param camera: camera name or id, default :data:`DEFAULT_CAMERA`
+    :param action_repeat: simulator steps per agent step, rewards summed (spec: 2)
+    :param shadows: render shadows (default, the spec's images); ``False`` renders 2-4x faster
+    :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
+    """
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"Pixel envs render with render_mode='rgb_array', got {render_mode!r}")
+    if task not in ADROIT_TASKS:
+        raise unknown_name_error("Adroit task", task, ADROIT_TASKS)
+    gymnasium_robotics = import_extra("gymnasium_robotics", "adroit")
+    gym.register_envs(gymnasium_robotics)
+    check_rendering()
+    check_image_size(image_size)  # gymnasium's MujocoEnv sizes the framebuffer to the frame
+    camera_kwarg = {"camera_name": camera} if isinstance(camera, str) else {"camera_id": camera}
+    env = gym.make(
+        f"AdroitHand{task.capitalize()}-v1",
+        reward_type="sparse" if sparse else "dense",
+        max_episode_steps=SUITES["adroit"].env_steps_per_episode,
+        render_mode="rgb_array",
+        width=image_size,
+        height=image_size,
+        disable_env_checker=True,
+        **camera_kwarg,
+    )
+    model = env.unwrapped.model
+    try:
+        resolve_camera(camera, [model.camera(index).name for index in range(model.ncam)])
+    except ValueError:
+        env.close()
+        raise
+    if not shadows:
+        disable_shadows(model)
+    env = ActionRepeat(env, action_repeat)
+    if sparse:
+        env = SuccessReward(env)
+    return PixelObservation(EpisodeSuccess(env), image_size)

@@ -1,0 +1,148 @@
+"""Headless MuJoCo rendering: the ``MUJOCO_GL`` default, a GL probe, camera and image-size checks.
+
+Rendering is 95-99% of a pixel env step's cost on CPU (spec, "Environments"), and it is the part
+that fails on a fresh headless machine. MuJoCo and dm_control read ``MUJOCO_GL`` once, when their
+GL modules are imported, so the default has to be in place before that import: the suite
+factories call :func:`configure_mujoco_gl` before they import their simulator, and
+``import sb3_vsimba`` calls it too, so that user code importing MuJoCo afterwards gets it as well.
+"""
+
+import os
+import sys
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+#: Modules that read ``MUJOCO_GL`` (or ``PYOPENGL_PLATFORM``) at import time.
+_GL_MODULES = ("mujoco.gl_context", "dm_control._render", "OpenGL")
+
+#: Debian packages each backend needs, named in :class:`RenderingUnavailableError`.
+DEBIAN_PACKAGES = {
+    "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0",
+    "osmesa": "libosmesa6",
+}
+
+_probe_result: str | None = None
+
+
+class RenderingUnavailableError(RuntimeError):
+    """No OpenGL backend can render offscreen in this process."""
+
+
+def configure_mujoco_gl() -> str | None:
+    """Default ``MUJOCO_GL`` to ``egl`` when it is unset and there is no display.
+
+    A value the user set is left alone, and so is a machine with a display (where MuJoCo's GLFW
+    default works). Setting it after MuJoCo or dm_control loaded its GL module would have no
+    effect, so that case warns instead of pretending.
+
+    :return: the value of ``MUJOCO_GL`` now in effect (``None`` when it stays unset)
+    """
+    if "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return os.environ.get("MUJOCO_GL")
+    loaded = [name for name in _GL_MODULES if name in sys.modules]
+    if loaded:
+        warnings.warn(
+            f"MUJOCO_GL is unset and there is no display, but {', '.join(loaded)} was imported before "
+            "sb3_vsimba, so MUJOCO_GL=egl can no longer take effect. Import sb3_vsimba first, or run "
+            "with MUJOCO_GL=egl set in the environment.",
+            stacklevel=2,
+        )
+        return None
+    os.environ["MUJOCO_GL"] = "egl"
+    return "egl"
+
+
+def _install_hint(backend: str) -> str:
+    if backend in DEBIAN_PACKAGES:
+        return f"On Debian/Ubuntu: `apt-get install {DEBIAN_PACKAGES[backend]}`."
+    return (
+        f"MUJOCO_GL={backend or '(unset)'} needs a display; on a headless machine set MUJOCO_GL=egl "
+        f"(Debian/Ubuntu: `apt-get install {DEBIAN_PACKAGES['egl']}`) or MUJOCO_GL=osmesa "
+        f"(`apt-get install {DEBIAN_PACKAGES['osmesa']}`)."
+    )
+
+
+def check_rendering() -> str:
+    """Render one frame of an empty MuJoCo model to prove that offscreen GL works here.
+
+    The probe runs once per process (a few hundred milliseconds). A failure is reported with the
+    Debian packages the selected backend needs, instead of the backend's own error (for example
+    ``AttributeError: 'NoneType' object has no attribute 'glGetError'`` when osmesa is missing).
+
+    :return: the backend that rendered (the value of ``MUJOCO_GL``, ``""`` for MuJoCo's default)
+    :raises RenderingUnavailableError: when no frame can be rendered
+    """
+    global _probe_result
+    if _probe_result is not None:
+        return _probe_result
+    configure_mujoco_gl()
+    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
+    try:
+        import mujoco
+
+        model = mujoco.MjModel.from_xml_string("<mujoco/>")
+        renderer = mujoco.Renderer(model, height=8, width=8)
+        try:
+            renderer.update_scene(mujoco.MjData(model))
+            renderer.render()
+        finally:
+            renderer.close()
+    # The probe is the only thing in this block, so any failure in it is a GL failure; backends
+    # raise ImportError, AttributeError, RuntimeError, mujoco.FatalError or OpenGL errors.
+    except Exception as error:
+        raise RenderingUnavailableError(
+            f"MuJoCo cannot render offscreen with MUJOCO_GL={backend or '(unset)'}: "
+            f"{type(error).__name__}: {error}. {_install_hint(backend)}"
+        ) from error
+    _probe_result = backend
+    return backend
+
+
+def check_image_size(image_size: int, max_width: int | None = None, max_height: int | None = None) -> int:
+    """Validate a square frame size.
+
+    :param image_size: frame height and width in pixels (the spec uses 84)
+    :param max_width: the model's offscreen framebuffer width, when the renderer cannot grow it
+    :param max_height: the model's offscreen framebuffer height, likewise
+    :return: ``image_size`` as an ``int``
+    """
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
+        raise ValueError(f"image_size must be a positive int (frames are square, e.g. 84), got {image_size!r}")
+    if (max_width is not None and image_size > max_width) or (max_height is not None and image_size > max_height):
+        raise ValueError(
+            f"image_size={image_size} is larger than this model's offscreen framebuffer "
+            f"({max_width}x{max_height}); use image_size <= {min(max_width or image_size, max_height or image_size)}"
+        )
+    return image_size
+
+
+def resolve_camera(camera: int | str, camera_names: Sequence[str]) -> int:
+    """Turn a camera name or id into a model camera id, or explain which cameras exist.
+
+    :param camera: a camera name, a camera id in ``[0, len(camera_names))``, or -1 for MuJoCo's
+        free camera
+    :param camera_names: the model's camera names, in id order
+    :return: the camera id
+    """
+    available = ", ".join(f"{index}: {name!r}" for index, name in enumerate(camera_names))
+    if isinstance(camera, str):
+        if camera in camera_names:
+            return list(camera_names).index(camera)
+        raise ValueError(f"Unknown camera {camera!r}; this model has cameras {{{available}}} (or -1, the free camera)")
+    if isinstance(camera, bool) or not isinstance(camera, int) or not -1 <= camera < len(camera_names):
+        raise ValueError(
+            f"Camera id {camera!r} is out of range; this model has cameras {{{available}}} (or -1, the free camera)"
+        )
+    return camera
+
+
+def disable_shadows(model: Any) -> None:
+    """Turn shadows off for renderers created after this call (2-4x faster on CPU, changes the images).
+
+    MuJoCo sizes the shadow map when a rendering context is made, so this only affects contexts
+    made later; the suite factories call it before the first render.
+
+    :param model: a ``mujoco.MjModel`` (or dm_control's wrapper of one)
+    """
+    model.vis.quality.shadowsize = 0

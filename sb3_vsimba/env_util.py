@@ -1,0 +1,101 @@
+"""Build the paper's training VecEnv for a V-Simba id, and the discount heuristic (spec, "Data")."""
+
+from collections.abc import Mapping
+from functools import partial
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from sb3_vsimba.envs.registration import suite_info
+from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
+
+
+def heuristic_discount(episode_length: int) -> float:
+    """TD-MPC2's discount heuristic: ``clip(1 - 5 / L, 0.95, 0.995)``.
+
+    DMC (L = 500 agent steps) gives 0.99, Meta-World (250) 0.98, Adroit (100) 0.95.
+
+    :param episode_length: episode length ``L`` in agent steps (after action repeat)
+    """
+    if isinstance(episode_length, bool) or not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
+        raise ValueError(f"episode_length must be a positive number of agent steps, got {episode_length!r}")
+    return float(np.clip(1.0 - 5.0 / episode_length, 0.95, 0.995))
+
+
+class VSimbaEnv(NamedTuple):
+    """What :func:`make_vsimba_env` returns; unpack it as ``venv, gamma = make_vsimba_env(...)``.
+
+    :param venv: the wrapped VecEnv
+    :param gamma: the discount to train with: the one given, else :func:`heuristic_discount` of
+        the suite's episode length (also the discount of the reward scaling's return)
+    """
+
+    venv: VecEnv
+    gamma: float
+
+
+def _make_registered_env(env_id: str, **env_kwargs: Any) -> gym.Env:
+    # Imported here so that a SubprocVecEnv worker (a fresh process) registers the ids first.
+    import sb3_vsimba.envs  # noqa: F401
+
+    return gym.make(env_id, **env_kwargs)
+
+
+def make_vsimba_env(
+    env_id: str,
+    n_envs: int = 1,
+    seed: int | None = 0,
+    vec_env_cls: type[DummyVecEnv | SubprocVecEnv] | None = None,
+    frame_stack: int = 3,
+    reward_scaling: bool = True,
+    gamma: float | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    vec_env_kwargs: Mapping[str, Any] | None = None,
+    monitor_dir: str | None = None,
+) -> VSimbaEnv:
+    """The paper's pixel pipeline for a ``vsimba/...`` id, built with SB3's ``make_vec_env``.
+
+    Per env: pixels, action repeat and the suite's time limit (the registered env), then SB3's
+    ``Monitor``, which so records episode returns in the task's reward units summed over the
+    action repeat, episode lengths in agent steps, and ``is_success`` for success-rated suites.
+    Then the VecEnv (``SubprocVecEnv`` renders in parallel worker processes),
+    :class:`~sb3_vsimba.vec_env.VecPaddedFrameStack` with the suite's reset padding, and
+    :class:`~sb3_vsimba.vec_env.VecReturnScaling` outermost.
+
+    :param env_id: a V-Simba id, e.g. ``"vsimba/dmc-cartpole-swingup-v0"`` (see ``sb3_vsimba.envs.PAPER_TASKS``)
+    :param n_envs: number of envs
+    :param seed: env ``i`` is reset with ``seed + i`` first (and its action space seeded); ``None``: unseeded
+    :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
+    :param frame_stack: frames per observation (spec: 3); 1 leaves single frames
+    :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (spec: on for training;
+        turn it off for evaluation envs)
+    :param gamma: discount of the reward scaling's return; ``None``: the suite's heuristic discount
+    :param env_kwargs: passed to the env: ``image_size``, ``camera``, ``action_repeat``, ``shadows``
+    :param vec_env_kwargs: passed to the VecEnv class, e.g. ``{"start_method": "spawn"}``
+    :param monitor_dir: where ``Monitor`` writes its CSV files (none by default)
+    :return: the VecEnv and the discount
+    """
+    suite = suite_info(env_id)
+    if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
+        raise ValueError(f"frame_stack must be a positive int (spec: 3), got {frame_stack!r}")
+    env_kwargs = dict(env_kwargs or {})
+    if gamma is None:
+        gamma = heuristic_discount(suite.episode_length(env_kwargs.get("action_repeat", 2)))
+    venv: VecEnv = make_vec_env(
+        partial(_make_registered_env, env_id),
+        n_envs=n_envs,
+        seed=seed,
+        monitor_dir=monitor_dir,
+        env_kwargs=env_kwargs,
+        vec_env_cls=vec_env_cls,
+        vec_env_kwargs=dict(vec_env_kwargs or {}),
+        monitor_kwargs={"info_keywords": ("is_success",)} if suite.success_metric else None,
+    )
+    if frame_stack > 1:
+        venv = VecPaddedFrameStack(venv, frame_stack, padding=suite.frame_padding)
+    if reward_scaling:
+        venv = VecReturnScaling(venv, gamma=gamma)
+    return VSimbaEnv(venv, gamma)

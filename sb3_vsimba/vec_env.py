@@ -1,0 +1,194 @@
+"""VecEnv wrappers of the pixel pipeline: pixels from any VecEnv, frame stacking, return scaling.
+
+``make_vsimba_env`` stacks them as ``VecEnv -> VecPaddedFrameStack -> VecReturnScaling``.
+:class:`VecReturnScaling` must stay the outermost wrapper, above the frame stack: SB3's off-policy
+algorithms store ``get_original_obs()`` of the first ``VecNormalize`` they find, which has to be the
+stacked observation the policy saw.
+"""
+
+from typing import Literal
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from sb3_vsimba.envs.wrappers import TerminalFrame, to_channel_first
+
+
+class VecPixelObservation(VecEnvWrapper):
+    """Replace a VecEnv's observations by its envs' rendered frames, channel-first uint8.
+
+    Frames come from ``venv.get_images()``, so each env renders where it lives: a ``SubprocVecEnv``
+    renders in its worker processes, in parallel. The frame of a finished episode has to be
+    rendered before the VecEnv auto-resets that env, inside the VecEnv's own ``step``; that is
+    :class:`~sb3_vsimba.envs.wrappers.TerminalFrame`'s job. The envs of a ``DummyVecEnv`` are wrapped
+    with it here; envs living elsewhere must have been built with it (e.g.
+    ``make_vec_env(..., wrapper_class=TerminalFrame)``). ``info["terminal_observation"]`` is then the
+    terminal frame, as SB3's buffers and ``VecFrameStack`` expect.
+
+    :param venv: a VecEnv whose envs were made with ``render_mode="rgb_array"`` at ``height x width``
+        (e.g. ``make_vec_env("dm_control/cartpole-swingup-v0", env_kwargs={"render_mode": "rgb_array",
+        "render_kwargs": {"width": 84, "height": 84, "camera_id": 0}})``)
+    :param height: rendered frame height
+    :param width: rendered frame width
+    """
+
+    def __init__(self, venv: VecEnv, height: int = 84, width: int = 84) -> None:
+        if venv.render_mode != "rgb_array":
+            raise ValueError(
+                f"VecPixelObservation needs envs made with render_mode='rgb_array', got {venv.render_mode!r}"
+            )
+        if isinstance(venv, DummyVecEnv):
+            venv.envs = [
+                env if venv.env_is_wrapped(TerminalFrame, i)[0] else TerminalFrame(env)
+                for i, env in enumerate(venv.envs)
+            ]
+        elif not all(venv.env_is_wrapped(TerminalFrame)):
+            raise ValueError(
+                f"The envs of this {type(venv).__name__} live outside this process, so VecPixelObservation cannot "
+                "render their last frame before the VecEnv resets them: build them with the TerminalFrame wrapper "
+                "outermost, e.g. make_vec_env(..., wrapper_class=sb3_vsimba.envs.TerminalFrame)"
+            )
+        super().__init__(venv, observation_space=spaces.Box(0, 255, (3, height, width), dtype=np.uint8))
+
+    def _frames(self) -> np.ndarray:
+        shape = self.observation_space.shape
+        return np.stack([to_channel_first(frame, shape) for frame in self.venv.get_images()])
+
+    def reset(self) -> VecEnvObs:
+        self.venv.reset()
+        return self._frames()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        _, rewards, dones, infos = self.venv.step_wait()
+        for env_index in np.flatnonzero(dones):
+            terminal_frame = infos[env_index].pop("terminal_frame")
+            infos[env_index]["terminal_observation"] = to_channel_first(terminal_frame, self.observation_space.shape)
+        return self._frames(), rewards, dones, infos
+
+
+class VecPaddedFrameStack(VecFrameStack):
+    """SB3's channel-first ``VecFrameStack`` with the reset padding chosen per suite.
+
+    Frames are stacked frame-major, oldest first: ``(3, 84, 84)`` frames give ``(9, 84, 84)``. At a
+    reset, SB3 fills the older slots with zeros, which is the spec's padding for Meta-World; DMC's
+    is copies of the reset frame (DrQ-v2), which SB3's ``VecFrameStack`` has no option for, hence
+    this subclass. ``info["terminal_observation"]`` is the stack SB3 builds, unchanged.
+
+    :param venv: a VecEnv of channel-first frames
+    :param n_stack: frames per observation (spec: 3)
+    :param padding: ``"reset"`` (copies of the reset frame) or ``"zeros"`` (SB3's behaviour)
+    """
+
+    def __init__(self, venv: VecEnv, n_stack: int = 3, padding: Literal["reset", "zeros"] = "reset") -> None:
+        if padding not in ("reset", "zeros"):
+            raise ValueError(f"padding must be 'reset' (copies of the reset frame) or 'zeros', got {padding!r}")
+        super().__init__(venv, n_stack, channels_order="first")
+        self.padding = padding
+
+    def _pad_with_reset_frame(self, env_indices: np.ndarray) -> None:
+        stacked = self.stacked_obs.stacked_obs
+        channels = stacked.shape[1] // self.stacked_obs.n_stack
+        for env_index in env_indices:
+            stacked[env_index] = np.tile(stacked[env_index, -channels:], (self.stacked_obs.n_stack, 1, 1))
+
+    def reset(self) -> VecEnvObs:
+        observations = super().reset()
+        if self.padding == "reset":
+            self._pad_with_reset_frame(np.arange(self.num_envs))
+        return observations
+
+    def step_wait(self) -> VecEnvStepReturn:
+        observations, rewards, dones, infos = super().step_wait()
+        if self.padding == "reset":
+            self._pad_with_reset_frame(np.flatnonzero(dones))
+        return observations, rewards, dones, infos
+
+
+class ReturnStatistics(RunningMeanStd):
+    """SB3's running mean/variance of the discounted return G, plus ``abs_max = max |G|`` so far.
+
+    Keeping the maximum inside the statistics object means that whatever SB3 does with
+    ``VecNormalize.ret_rms`` (pickling, ``sync_envs_normalization`` to an evaluation env) carries it.
+
+    :param epsilon: initial count of the running statistics (spec: Welford with count 1e-4)
+    """
+
+    def __init__(self, epsilon: float = 1e-4) -> None:
+        super().__init__(epsilon=epsilon, shape=())
+        self.abs_max = 0.0
+
+    def update(self, arr: np.ndarray) -> None:
+        super().update(arr)
+        self.abs_max = max(self.abs_max, float(np.max(np.abs(arr))))
+
+    def combine(self, other: RunningMeanStd) -> None:
+        super().combine(other)
+        self.abs_max = max(self.abs_max, getattr(other, "abs_max", 0.0))
+
+    def copy(self) -> "ReturnStatistics":
+        new = ReturnStatistics()
+        new.mean, new.var, new.count, new.abs_max = self.mean.copy(), self.var.copy(), float(self.count), self.abs_max
+        return new
+
+
+class VecReturnScaling(VecNormalize):
+    """The spec's reward scaling, as a ``VecNormalize`` that leaves observations untouched.
+
+    Per env ``G <- gamma * (1 - done_prev) * G + r`` on every collected transition; G's running
+    variance (Welford, count starting at 1e-4) and ``G_abs_max = max |G|`` are shared by the envs;
+    a reward is scaled as ``r / max(sqrt(var_G + epsilon), G_abs_max / support_bound)`` (spec,
+    "Data"; SimbaV2). SB3's ``VecNormalize`` already updates G in that order (it zeroes G after a
+    done, before the next reward is added) and keeps it out of pickles; this class replaces the
+    scale (no clipping) and adds ``G_abs_max`` through :class:`ReturnStatistics`.
+
+    SB3's off-policy algorithms store :meth:`get_original_reward` (raw) in the replay buffer and
+    call :meth:`normalize_reward` when sampling, so the current scale is applied at sampling time.
+    Statistics are saved and loaded with ``save`` / ``VecReturnScaling.load(path, venv)`` as for
+    ``VecNormalize``; set ``training = False`` to freeze them (evaluation).
+
+    :param venv: the VecEnv to wrap (outermost: above the frame stack)
+    :param training: update the statistics
+    :param gamma: discount of G; use the agent's discount (``make_vsimba_env`` passes the heuristic one)
+    :param epsilon: added to ``var_G`` under the square root (spec: 1e-8)
+    :param support_bound: the critic's support bound, 5 in the spec: a scaled return stays within it
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        training: bool = True,
+        gamma: float = 0.99,
+        epsilon: float = 1e-8,
+        support_bound: float = 5.0,
+    ) -> None:
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if epsilon <= 0.0 or support_bound <= 0.0:
+            raise ValueError(f"epsilon and support_bound must be positive, got {epsilon} and {support_bound}")
+        super().__init__(
+            venv,
+            training=training,
+            norm_obs=False,  # explicit: True would normalise uint8 pixels
+            norm_reward=True,
+            clip_reward=np.inf,
+            gamma=gamma,
+            epsilon=epsilon,
+        )
+        self.support_bound = support_bound
+        self.ret_rms = ReturnStatistics()
+
+    @property
+    def reward_scale(self) -> float:
+        """The current divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)``."""
+        return max(float(np.sqrt(self.ret_rms.var + self.epsilon)), self.ret_rms.abs_max / self.support_bound)
+
+    def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
+        """Scale rewards with the current statistics (does not update them)."""
+        return (reward / self.reward_scale).astype(np.float32)
+
+    def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:
+        """Undo :meth:`normalize_reward` with the current statistics."""
+        return reward * self.reward_scale

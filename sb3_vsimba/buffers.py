@@ -45,6 +45,13 @@ def _indices(storage: Storage, *indices: np.ndarray) -> tuple[np.ndarray | th.Te
     return indices
 
 
+def _take(storage: Storage, rows: np.ndarray) -> Storage:
+    """``storage[rows]`` for 1-D ``rows``; ``index_select`` is several times faster than tensor fancy indexing."""
+    if isinstance(storage, th.Tensor):
+        return storage.index_select(0, th.as_tensor(rows, device=storage.device))
+    return storage[rows]
+
+
 def _values(storage: Storage, values: np.ndarray) -> np.ndarray | th.Tensor:
     """``values`` in the form ``storage`` accepts for an assignment."""
     if isinstance(storage, th.Tensor):
@@ -108,8 +115,8 @@ class EpisodeStartFrames:
 
     def gather(self, ids: np.ndarray) -> Storage:
         """The frames with the given ids; id ``-1`` stands for an all-zero frame."""
-        rows, zero = _indices(self.frames, ids % self.capacity, ids < 0)
-        frames = self.frames[rows]
+        frames = _take(self.frames, ids % self.capacity)
+        (zero,) = _indices(frames, ids < 0)
         frames[zero] = 0
         return frames
 
@@ -122,8 +129,8 @@ class EpisodeStartFrames:
         )
         live = np.arange(self.tail, self.head)
         frames = _allocate((capacity, *self.frame_shape), self.dtype, self.device)
-        new_rows, old_rows = _indices(frames, live % capacity, live % self.capacity)
-        frames[new_rows] = self.frames[old_rows]
+        (rows,) = _indices(frames, live % capacity)
+        frames[rows] = _take(self.frames, live % self.capacity)
         self.frames = frames
 
 
@@ -402,10 +409,9 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         """
         steps = self._n_added - 1 - (self.pos - 1 - slots) % self.buffer_size
         positions = np.arange(self.n_stack) + offset
-        rows, ring_envs = _indices(
-            self.frames, (steps[:, None] + positions - self.n_stack) % self._ring_rows, envs[:, None]
-        )
-        frames = self.frames[rows, ring_envs]
+        rows = (steps[:, None] + positions - self.n_stack) % self._ring_rows * self.n_envs + envs[:, None]
+        ring = self.frames.reshape(self._ring_rows * self.n_envs, *self.frame_shape)
+        frames = _take(ring, rows.ravel()).reshape(len(slots), self.n_stack, *self.frame_shape)
         in_sequence = self.episode_pos[slots, envs].astype(np.int64)[:, None] + positions
         sample_idx, stack_idx = np.nonzero(in_sequence < self.n_stack)
         if len(sample_idx):
@@ -432,7 +438,15 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
             return obs
         return BaseBuffer._normalize_obs(obs, env)
 
-    def to_torch(self, array: Storage, copy: bool = True) -> th.Tensor:
-        if isinstance(array, th.Tensor):  # a fresh gather from storage_device frames
+    def to_torch(self, array: Storage, copy: bool = False) -> th.Tensor:
+        """
+        Convert a batch array to a tensor on ``device``.
+
+        :param array: A NumPy array, or a tensor gathered from ``storage_device`` frames
+        :param copy: Copy NumPy data on the CPU. Unlike SB3's default, ``False``: every array ``_get_samples``
+            converts is already a fresh gather (fancy indexing copies), and copying a pixel batch again costs
+            more than gathering it.
+        """
+        if isinstance(array, th.Tensor):
             return array.to(self.device)
         return super().to_torch(array, copy=copy)

@@ -122,10 +122,10 @@ def assert_same_samples(
     slots = np.repeat(np.arange(reference.size()), 16 * reference.n_envs)
     np.random.seed(seed)
     envs = np.random.randint(0, reference.n_envs, size=slots.shape)
-    assert len(set(zip(slots, envs, strict=True))) == reference.size() * reference.n_envs, "not every pair covered"
+    assert np.unique(slots * reference.n_envs + envs).size == reference.size() * reference.n_envs, "pair missed"
     mine, theirs = samples_at(ours, slots, env, seed), samples_at(reference, slots, env, seed)
-    for name in ReplayBufferSamples._fields:
-        assert th.equal(getattr(mine, name), getattr(theirs, name)), name
+    for name in ReplayBufferSamples._fields:  # NumPy compares uint8 several times faster than torch on this CPU
+        np.testing.assert_array_equal(getattr(mine, name).numpy(), getattr(theirs, name).numpy(), err_msg=name)
 
 
 def fill_and_compare(ours: ReplayBuffer, reference: ReplayBuffer, transitions: list[tuple], **kwargs: Any) -> None:

@@ -10,11 +10,13 @@ the model for the dormant ratio and the feature norm).
 
 Readings this module fixes where the paper is loose:
 
-- dormant ratio: a unit is an output feature of a layer (dim 1); for conv maps ``(B, C, H, W)`` it is
-  a channel, its activation averaged over batch and space. "Layers" are the outputs of nonlinearity
-  modules (:data:`ACTIVATION_TYPES`). V-Simba's only nonlinearities are the ``nn.ReLU`` inside its
-  blocks (encoder: after each 1x1 expansion conv; actor and critic: inside each residual MLP block);
-  its stem, LayerNorms and pooling have none, so they are not layers for this metric.
+- dormant ratio: a unit is an output feature of a layer (dim 1, or ``unit_dim``); for conv maps
+  ``(B, C, H, W)`` it is a channel, its activation averaged over batch and space. The layers are the
+  outputs of the nonlinearity modules (:data:`ACTIVATION_TYPES`) of a module group. V-Simba's only
+  nonlinearities are the ReLUs inside its blocks (encoder: after each pointwise expansion; actor and
+  critic: inside each residual MLP block); its stem, LayerNorms and pooling have none, so they are not
+  layers for this metric. Hooks see only ``nn.ReLU`` modules, not ``F.relu`` calls; a ReLU applied to
+  channel-last maps ``(B, H, W, C)`` (a pointwise ``nn.Linear`` on permuted maps) needs ``unit_dim=-1``.
 - effective norm: the spec's ``sum_i w_i ||theta_i||_2`` with ``w_i = numel_i / sum_j numel_j`` is the
   default (``p=1``); the paper writes the left side squared, which SimbaV2's reference code computes as
   ``sqrt(sum_i w_i ||theta_i||_2^2)``: ``p=2`` gives that reading.
@@ -23,24 +25,23 @@ Readings this module fixes where the paper is loose:
   negative curvature dominates, the reported value is still the top of the spectrum (it may be negative
   only when the Hessian is negative definite).
 
-Cost, measured on the development machine (2 CPU cores, torch 2.13 CPU) for the V-Simba critic loss
-(spec's encoder + categorical critic head, 5.0M parameters, batch 256 of 9x84x84 frames):
+Cost of one call, relative to one critic loss + ``backward()`` (the unit below), measured for the
+V-Simba ``CnnPolicy`` critic loss (encoder + categorical head, 4.77M parameters, batch 256 of 9x84x84
+frames, A = 6) on the 2-core development CPU while other jobs shared it (load 2 to 11, so ratios are
+good to about +-50%; one unit took 1.8 to 4.3 s there):
 
-================================================  ==========  ===========================
-call                                              seconds     relative to loss + backward
-================================================  ==========  ===========================
-critic loss + ``backward()`` (the reference)      0.87        1
-``sharpness`` (Lanczos, ``max_iter=20``)          30.5        35 (1 + 20 HVPs of ~1.5)
-``collect_activations`` + ``dormant_ratio``       0.31        0.36 (one no-grad forward)
-``feature_diversity`` (256 x 800)                 0.0003      < 0.001
-``effective_param_norm`` / ``effective_grad_norm`` 0.002      < 0.01
-================================================  ==========  ===========================
+- ``sharpness`` (Lanczos, defaults ``max_iter=20, tol=1e-3``): converged after 8 Hessian-vector products
+  (HVPs), 32 to 40 units in three runs; 80 to 127 units when all 20 are used. One HVP (double backward)
+  costs 4 to 6 units at batch 256 (1.3 at batch 32; a profile shows mostly elementwise products), so
+  budget ``1 + 5 * max_iter`` units. Memory: ``max_iter`` Lanczos vectors of the parameter size
+  (20 x 4.77M float32 = 0.38 GB) plus the double-backward graph.
+- ``collect_activations`` + ``dormant_ratio`` for the encoder and critic groups: 1.0 to 1.3 units (two
+  no-grad forwards with hooks and copies; timed on the ``nn.Linear`` outputs, as the blocks measured
+  call ``F.relu``).
+- ``feature_diversity``, ``effective_feature_norm``, ``effective_param_norm``, ``effective_grad_norm``
+  together: under 0.1 unit.
 
-One Hessian-vector product (double backward) costs about 1.5 loss + backward passes, so a sharpness
-call costs about ``1 + 1.5 * max_iter`` of them and holds ``max_iter`` Lanczos vectors of the parameter
-size (20 x 5.0M float32 = 0.4 GB). Measured with ``python`` on a stand-in of the spec's networks
-(commands in the report of issue 5); at the paper's rate (one call every 10,000 updates) it adds under
-0.5% to training time.
+At the paper's rate (one measurement every 10,000 updates) this adds well under 1% to training.
 """
 
 from __future__ import annotations
@@ -166,23 +167,30 @@ def collect_activations(
     return recorder.activations
 
 
-def unit_scores(activation: torch.Tensor) -> torch.Tensor:
+def unit_scores(activation: torch.Tensor, unit_dim: int = 1) -> torch.Tensor:
     """
     ReDo unit scores of one layer (paper, appendix A, "Dormant ratio"; Sokar et al. 2023).
 
-    ``s_i = E_x |h_i(x)| / ((1/H) sum_k E_x |h_k(x)|)``, with the expectation over the batch (and over
-    space for conv maps: a unit is dim 1, the channel). A layer whose activations are all zero has all
-    scores zero (all its units are dormant) rather than ``nan``.
+    ``s_i = E_x |h_i(x)| / ((1/H) sum_k E_x |h_k(x)|)``, with the expectation over the batch (dim 0) and
+    over every other dim except ``unit_dim``: for conv maps a unit is a channel, averaged over space.
+    A layer whose activations are all zero has all scores zero (all its units are dormant), not ``nan``.
 
-    :param activation: ``(B, H)`` or ``(B, C, *spatial)`` activations of one layer
+    :param activation: activations of one layer, batch first: ``(B, H)``, ``(B, C, H, W)``, ...
+    :param unit_dim: the dim of the units: 1 for ``(B, H)`` and PyTorch's channel-first conv maps, -1 for
+        channel-last maps ``(B, H, W, C)`` (e.g. pointwise ``nn.Linear`` layers applied to permuted maps)
     :return: ``(H,)`` float64 scores, averaging 1 over the layer
     """
-    if activation.ndim < 2 or activation.shape[0] == 0 or activation.shape[1] == 0:
+    if activation.ndim < 2 or activation.shape[0] == 0:
         raise ValueError(
-            f"an activation must be (batch, units, ...) with batch and units > 0, got shape "
-            f"{tuple(activation.shape)}; add the batch dimension to a single sample with unsqueeze(0)"
+            f"an activation must be (batch, units, ...) with batch > 0, got shape {tuple(activation.shape)}; "
+            "add the batch dimension to a single sample with unsqueeze(0)"
         )
-    reduce_dims = [0, *range(2, activation.ndim)]
+    ndim = activation.ndim
+    if not -ndim <= unit_dim < ndim or unit_dim % ndim == 0 or activation.shape[unit_dim] == 0:
+        raise ValueError(
+            f"unit_dim must name a non-empty dim other than the batch dim 0 of shape {tuple(activation.shape)}"
+        )
+    reduce_dims = [d for d in range(ndim) if d != unit_dim % ndim]
     mean_abs = activation.detach().abs().mean(dim=reduce_dims, dtype=torch.float64)
     # tiny floor: a dead layer (all means 0) gives 0 / tiny = 0 instead of 0 / 0
     return mean_abs / mean_abs.mean().clamp_min(torch.finfo(torch.float64).tiny)
@@ -191,6 +199,7 @@ def unit_scores(activation: torch.Tensor) -> torch.Tensor:
 def dormant_ratio(
     activations: Sequence[torch.Tensor] | Mapping[str, torch.Tensor] | torch.Tensor,
     tau: float = 0.1,
+    unit_dim: int = 1,
 ) -> float:
     """
     Fraction of tau-dormant units over all units of all layers (paper, appendix A; spec "Diagnostics").
@@ -202,6 +211,7 @@ def dormant_ratio(
     :param activations: one tensor per layer (``(B, H)`` or conv ``(B, C, H, W)``), e.g. the output of
         :func:`collect_activations`; a single tensor is one layer
     :param tau: the dormancy threshold, 0.1 in the paper; 0 counts only units that are exactly zero
+    :param unit_dim: the dim of the units in every layer (see :func:`unit_scores`)
     :return: the dormant fraction in [0, 1]
     """
     if not (math.isfinite(tau) and tau >= 0):
@@ -214,7 +224,7 @@ def dormant_ratio(
         layers = list(activations)
     if not layers:
         raise ValueError("no activations given: pass one tensor per layer (see collect_activations)")
-    scores = torch.cat([unit_scores(layer).cpu() for layer in layers])
+    scores = torch.cat([unit_scores(layer, unit_dim).cpu() for layer in layers])
     if not torch.isfinite(scores).all():
         return math.nan
     return (scores <= tau).double().mean().item()
@@ -235,9 +245,7 @@ def feature_diversity(features: torch.Tensor, eps: float = 1e-8) -> float:
     :return: the diversity in [0, 1]
     """
     if features.ndim < 2 or features.shape[0] == 0:
-        raise ValueError(
-            f"features must be (batch, dim, ...) with batch > 0, got shape {tuple(features.shape)}"
-        )
+        raise ValueError(f"features must be (batch, dim, ...) with batch > 0, got shape {tuple(features.shape)}")
     unit = F.normalize(features.detach().flatten(1).double(), dim=1, eps=eps)
     mean_cos = unit.sum(dim=0).square().sum() / unit.shape[0] ** 2
     return ((1.0 - mean_cos) / 2.0).clamp_min(0.0).item()
@@ -296,9 +304,7 @@ def effective_grad_norm(params: nn.Module | Iterable[torch.Tensor], p: float = 1
     """
     grads = [q.grad for q in _parameters(params) if q.grad is not None]
     if not grads:
-        raise ValueError(
-            "no parameter has a .grad: run loss.backward() on the loss of these parameters first"
-        )
+        raise ValueError("no parameter has a .grad: run loss.backward() on the loss of these parameters first")
     return effective_norm(grads, p)
 
 
@@ -317,10 +323,7 @@ def effective_feature_norm(features: torch.Tensor | Sequence[torch.Tensor], p: f
     for t in tensors:
         if t.ndim < 2 or t.shape[0] == 0:
             raise ValueError(f"features must be (batch, dim, ...) with batch > 0, got shape {tuple(t.shape)}")
-    norms = [
-        torch.linalg.vector_norm(t.detach().flatten(1), dim=1, dtype=torch.float64).mean().item()
-        for t in tensors
-    ]
+    norms = [torch.linalg.vector_norm(t.detach().flatten(1), dim=1, dtype=torch.float64).mean().item() for t in tensors]
     return _weighted_norm_mean(norms, [t[0].numel() for t in tensors], p)
 
 
@@ -440,9 +443,7 @@ def sharpness(
     if frozen:
         raise ValueError(f"params {frozen} do not require grad: leave frozen parameters out of `params`")
     if len({(q.device, q.dtype) for q in params}) > 1:
-        raise ValueError(
-            "params must share one device and dtype, got several; estimate each group separately"
-        )
+        raise ValueError("params must share one device and dtype, got several; estimate each group separately")
     device, dtype = params[0].device, params[0].dtype
 
     with torch.enable_grad():
@@ -450,9 +451,7 @@ def sharpness(
         if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
             raise ValueError("loss_fn must return a scalar tensor (reduce the loss with .mean())")
         if not loss.requires_grad:
-            raise ValueError(
-                "the loss does not depend on params: build it from the module, not under no_grad"
-            )
+            raise ValueError("the loss does not depend on params: build it from the module, not under no_grad")
         grads = torch.autograd.grad(loss.reshape(()), params, create_graph=True, allow_unused=True)
     # a gradient without a graph is constant in params: its rows of the Hessian are zero
     curved = [(i, g) for i, g in enumerate(grads) if g is not None and g.requires_grad]

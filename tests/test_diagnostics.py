@@ -166,6 +166,19 @@ def test_dormant_ratio_conv_unit_is_a_channel():
     assert dormant_ratio(maps) == pytest.approx(1 / 3)
 
 
+def test_dormant_ratio_channel_last_maps():
+    gen = torch.Generator().manual_seed(2)
+    maps = torch.relu(torch.randn(4, 5, 3, 3, generator=gen) + torch.linspace(-4.0, 1.0, 5).view(1, 5, 1, 1))
+    channel_last = maps.permute(0, 2, 3, 1)  # (B, H, W, C), as a pointwise nn.Linear sees the map
+    torch.testing.assert_close(unit_scores(channel_last, unit_dim=-1), unit_scores(maps))
+    torch.testing.assert_close(unit_scores(channel_last, unit_dim=3), unit_scores(maps))
+    assert dormant_ratio([channel_last], unit_dim=-1) == dormant_ratio([maps]) > 0.0
+    assert dormant_ratio([channel_last], unit_dim=-1) == pytest.approx(brute_dormant_ratio([maps], 0.1))
+    for bad in (0, 4, -5):
+        with pytest.raises(ValueError, match="unit_dim"):
+            unit_scores(maps, unit_dim=bad)
+
+
 def test_dormant_ratio_matches_brute_force_on_mixed_layers():
     gen = torch.Generator().manual_seed(1)
     dense = torch.relu(torch.randn(32, 20, generator=gen) * torch.linspace(0.0, 2.0, 20))

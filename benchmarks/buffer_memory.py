@@ -6,7 +6,7 @@ synthetic episodes; its figure is measured twice: the bytes of every array it ho
 process's resident memory (RSS) from before construction to after filling. SB3's figure is the bytes of the
 arrays of a ReplayBuffer for the same data at a small capacity, scaled (it would need 63.5 GB at 500k).
 
-    python benchmarks/buffer_memory.py [--capacity 50000]
+    python benchmarks/buffer_memory.py [--capacity 50000] [--scenarios dmc metaworld adroit]
 """
 
 import argparse
@@ -24,6 +24,12 @@ FRAME = (3, 84, 84)
 N_STACK = 3
 ACTION_DIM = 6
 PAPER_TRANSITIONS = 500_000  # 1M env steps with action repeat 2
+# Agent steps per episode and frame-stack padding of the paper's suites (spec "Environments").
+SCENARIOS = {
+    "dmc": ("DMC: 500 steps, reset pad", 500, "reset"),
+    "metaworld": ("MW: 250 steps, zero pad", 250, "zeros"),
+    "adroit": ("Adroit: 100 steps, zeros", 100, "zeros"),
+}
 
 
 def spaces_for(frame: tuple[int, ...] = FRAME, n_stack: int = N_STACK) -> tuple[spaces.Box, spaces.Box]:
@@ -100,6 +106,7 @@ def measure(capacity: int, episode_length: int, padding: str) -> tuple[float, fl
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--capacity", type=int, default=50_000, help="transitions (50k: about 1.1 GB)")
+    parser.add_argument("--scenarios", nargs="+", choices=list(SCENARIOS), default=list(SCENARIOS))
     args = parser.parse_args()
 
     frame_bytes = int(np.prod(FRAME))
@@ -111,11 +118,8 @@ def main() -> None:
     sb3_gb = sb3 * PAPER_TRANSITIONS / 1e9
     print(f"SB3 ReplayBuffer (obs + next_obs stacks): {sb3:.0f} B/transition, {sb3_gb:.1f} GB for 500k transitions")
     print(f"{'episodes':<26}{'held B/tr':>10}{'RSS B/tr':>10}{'x frame':>9}{'GB @500k':>10}{'SB3/ours':>10}  bound")
-    for name, length, padding in (
-        ("DMC: 500 steps, reset pad", 500, "reset"),
-        ("MW: 250 steps, zero pad", 250, "zeros"),
-        ("Adroit: 100 steps, zeros", 100, "zeros"),
-    ):
+    for scenario in args.scenarios:
+        name, length, padding = SCENARIOS[scenario]
         held, rss = measure(args.capacity, length, padding)
         worst = max(held, rss)
         print(

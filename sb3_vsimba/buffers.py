@@ -30,12 +30,11 @@ def _allocate(shape: tuple[int, ...], dtype: np.dtype, device: th.device | None)
     ``np.zeros`` maps untouched pages lazily, so host memory is only used as the buffer fills; a CPU tensor
     shares such an array instead of zero-filling (and touching) every page as ``th.zeros`` would.
     """
-    host = np.zeros(shape, dtype=dtype)
     if device is None:
-        return host
+        return np.zeros(shape, dtype=dtype)
     if device.type == "cpu":
-        return th.from_numpy(host)
-    return th.zeros(shape, dtype=th.from_numpy(host[:0]).dtype, device=device)
+        return th.from_numpy(np.zeros(shape, dtype=dtype))
+    return th.zeros(shape, dtype=th.from_numpy(np.zeros(0, dtype=dtype)).dtype, device=device)
 
 
 def _indices(storage: Storage, *indices: np.ndarray) -> tuple[np.ndarray | th.Tensor, ...]:
@@ -257,6 +256,7 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         action_dtype = np.dtype(self._maybe_cast_dtype(action_space.dtype))
         if check_memory:
             frame_bytes = math.prod(self.frame_shape) * dtype.itemsize
+            # action, float32 reward/done/timeout, uint8 episode_pos, int64 start_ids
             per_slot = self.action_dim * action_dtype.itemsize + 3 * 4 + 1 + 8 * n_stack
             self._check_memory(
                 frames=(self._ring_rows * n_envs + start_capacity) * frame_bytes,
@@ -368,9 +368,9 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         self.actions[self.pos] = np.asarray(action).reshape((self.n_envs, self.action_dim))
         self.rewards[self.pos] = np.asarray(reward)
         self.dones[self.pos] = np.asarray(done)
-        self.timeouts[self.pos] = 0.0
-        if self.handle_timeout_termination:
-            self.timeouts[self.pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
+        # Always written: a slot may hold an episode cut by a reset (above) from its previous pass.
+        truncated = [info.get("TimeLimit.truncated", False) for info in infos] if self.handle_timeout_termination else 0
+        self.timeouts[self.pos] = truncated
 
         self._last_next_obs[...] = next_obs
         self._episode_open = ~np.asarray(done, dtype=bool).reshape(self.n_envs)
@@ -422,21 +422,23 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
 
     def reset(self) -> None:
         super().reset()
-        pool = self.start_frames
-        self.start_frames = EpisodeStartFrames(pool.capacity, pool.frame_shape, pool.dtype, pool.device)
+        # Frames are addressed by absolute add step, so they stay valid; only the open episodes must end.
         self._episode_open[:] = False
-        self._n_added = 0
 
     @staticmethod
-    def _normalize_obs(obs: Any, env: VecNormalize | None = None) -> Any:
-        if isinstance(obs, th.Tensor):
-            if env is not None and env.norm_obs:
-                raise ValueError(
-                    "Frames kept on a torch storage_device cannot go through VecNormalize's observation "
-                    "normalisation: use VecNormalize(norm_obs=False) (the policy scales pixels itself)."
-                )
+    def _normalize_obs(obs: Storage, env: VecNormalize | None = None) -> Storage:
+        """
+        SB3's observation normalisation, without ``VecNormalize``'s defensive deep copy of the batch when it
+        does not normalise observations (``norm_obs=False``, as for pixels): rebuilt stacks are fresh arrays.
+        """
+        if env is None or not env.norm_obs:
             return obs
-        return BaseBuffer._normalize_obs(obs, env)
+        if isinstance(obs, th.Tensor):
+            raise ValueError(
+                "Frames kept on a torch storage_device cannot go through VecNormalize's observation "
+                "normalisation: use VecNormalize(norm_obs=False) (the policy scales pixels itself)."
+            )
+        return env.normalize_obs(obs)
 
     def to_torch(self, array: Storage, copy: bool = False) -> th.Tensor:
         """

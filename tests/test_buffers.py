@@ -103,11 +103,13 @@ def record(venv: VecEnv, n_steps: int, seed: int = 0) -> list[tuple]:
     return transitions
 
 
-def make_pair(venv: VecEnv, buffer_size: int, **kwargs: Any) -> tuple[FrameStackReplayBuffer, NStepReplayBuffer]:
+def make_pair(
+    venv: VecEnv, buffer_size: int, handle_timeout_termination: bool = True, **kwargs: Any
+) -> tuple[FrameStackReplayBuffer, NStepReplayBuffer]:
+    """Our buffer (with ``kwargs``) and SB3's, same settings: n_steps 3, gamma 0.9."""
     args = (buffer_size, venv.observation_space, venv.action_space)
-    ours = FrameStackReplayBuffer(*args, n_envs=venv.num_envs, n_stack=N_STACK, n_steps=3, gamma=0.9, **kwargs)
-    reference = NStepReplayBuffer(*args, n_envs=venv.num_envs, n_steps=3, gamma=0.9)
-    return ours, reference
+    common = dict(n_envs=venv.num_envs, n_steps=3, gamma=0.9, handle_timeout_termination=handle_timeout_termination)
+    return FrameStackReplayBuffer(*args, n_stack=N_STACK, **common, **kwargs), NStepReplayBuffer(*args, **common)
 
 
 def samples_at(buffer: ReplayBuffer, slots: np.ndarray, env: VecNormalize | None, seed: int) -> ReplayBufferSamples:
@@ -115,14 +117,30 @@ def samples_at(buffer: ReplayBuffer, slots: np.ndarray, env: VecNormalize | None
     return buffer._get_samples(slots, env=env)
 
 
+def covering_slots(size: int, n_envs: int, seed: int) -> np.ndarray:
+    """
+    Slot indices such that, with the env indices ``_get_samples`` draws after ``np.random.seed(seed)`` (which
+    depend only on how many there are), every (slot, env) pair is sampled.
+    """
+    n_samples = 2 * size * n_envs
+    while True:
+        np.random.seed(seed)
+        envs = np.random.randint(0, n_envs, size=n_samples)
+        if np.bincount(envs, minlength=n_envs).min() >= size:
+            break
+        n_samples *= 2
+    slots = np.zeros_like(envs)
+    for env in range(n_envs):
+        drawn = np.flatnonzero(envs == env)
+        slots[drawn] = np.arange(len(drawn)) % size
+    return slots
+
+
 def assert_same_samples(
     ours: ReplayBuffer, reference: ReplayBuffer, env: VecNormalize | None = None, seed: int = 0
 ) -> None:
     """Every (slot, env) of the reference, sampled at the same indices from both buffers, is identical."""
-    slots = np.repeat(np.arange(reference.size()), 16 * reference.n_envs)
-    np.random.seed(seed)
-    envs = np.random.randint(0, reference.n_envs, size=slots.shape)
-    assert np.unique(slots * reference.n_envs + envs).size == reference.size() * reference.n_envs, "pair missed"
+    slots = covering_slots(reference.size(), reference.n_envs, seed)
     mine, theirs = samples_at(ours, slots, env, seed), samples_at(reference, slots, env, seed)
     for name in ReplayBufferSamples._fields:  # NumPy compares uint8 several times faster than torch on this CPU
         np.testing.assert_array_equal(getattr(mine, name).numpy(), getattr(theirs, name).numpy(), err_msg=name)
@@ -206,6 +224,11 @@ def test_reward_scaling_at_sampling_time() -> None:
     scaled, raw = samples_at(ours, slots, scaler, 0), samples_at(ours, slots, None, 0)
     assert not th.allclose(scaled.rewards, raw.rewards)
     assert scaled.rewards.abs().max() <= 0.6 * (1 + 0.9 + 0.81) + 1e-6
+    # Observation normalisation (not for pixels, but SB3 allows it) goes through VecNormalize as in SB3.
+    normalizer = VecNormalize(venv, norm_obs=True, norm_reward=False)
+    normalizer.obs_rms.mean[:] = 100.0
+    assert_same_samples(ours, reference, env=normalizer)
+    assert samples_at(ours, slots, normalizer, 0).observations.dtype == th.float32
 
 
 def test_torch_storage_matches_numpy_storage() -> None:
@@ -215,6 +238,31 @@ def test_torch_storage_matches_numpy_storage() -> None:
     tensors, _ = make_pair(venv, buffer_size=45, storage_device="cpu")
     assert isinstance(tensors.frames, th.Tensor) and isinstance(tensors.start_frames.frames, th.Tensor)
     fill_and_compare(tensors, host, transitions)
+
+
+def test_without_timeout_handling_truncations_are_terminations() -> None:
+    venv = sb3_stacked(FRAME, "first")
+    transitions = record(venv, 60)
+    ours, reference = make_pair(venv, buffer_size=45, handle_timeout_termination=False)
+    fill_and_compare(ours, reference, transitions[:40])
+    # A reset without done (a new learn() call) still cuts the open episodes, until their slot is overwritten.
+    ours.add(*transitions[0])
+    assert ours.timeouts[ours.pos - 2].all()
+    for transition in transitions[1:16]:
+        ours.add(*transition)
+    assert not ours.timeouts.any()
+
+
+def test_reset_empties_the_buffer() -> None:
+    """After a reset (here mid-episode, before the buffer is full) it behaves as a new buffer."""
+    venv = sb3_stacked(FRAME, "first")
+    transitions = record(venv, 50)
+    ours, _ = make_pair(venv, buffer_size=45)
+    for transition in transitions[:10]:
+        ours.add(*transition)
+    ours.reset()
+    _, reference = make_pair(venv, buffer_size=45)
+    fill_and_compare(ours, reference, transitions[10:])
 
 
 def test_save_load_round_trip(tmp_path: Any) -> None:
@@ -329,3 +377,9 @@ def test_bad_input_is_rejected_with_the_fix() -> None:
         FrameStackReplayBuffer(*args, n_envs=3, n_stack=9).add(*record(venv, 1)[0])
     with pytest.raises(ValueError, match=r"expected \(n_envs, \*obs_shape\)"):
         FrameStackReplayBuffer(*args, n_envs=2).add(*record(venv, 1)[0])
+    with pytest.raises(IndexError, match="slot indices, env indices"):
+        FrameStackReplayBuffer(*args, n_envs=3).observations[0]
+    on_tensors = FrameStackReplayBuffer(*args, n_envs=3, storage_device="cpu")
+    on_tensors.add(*record(venv, 1)[0])
+    with pytest.raises(ValueError, match="norm_obs=False"):
+        on_tensors.sample(4, env=VecNormalize(venv, norm_obs=True, norm_reward=False))

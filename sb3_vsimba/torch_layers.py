@@ -18,7 +18,6 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
-from torch.nn import functional as F
 
 #: The constant appended before L2 normalisation (SimbaV2's "shift"); spec, "Predictor heads".
 SHIFT_CONSTANT = 3.0
@@ -91,13 +90,14 @@ class VSimbaConvBlock(nn.Module):
         self.conv = nn.Conv2d(channels, channels, kernel_size=3, stride=1, padding=1)
         self.norm = make_layer_norm(channels, use_layer_norm, layer_norm_affine)
         self.pointwise1 = nn.Linear(channels, expansion * channels)
+        self.act = nn.ReLU()
         self.pointwise2 = nn.Linear(expansion * channels, channels)
         self.pool = nn.MaxPool2d(kernel_size=2, stride=2)
         self.out_norm = make_channel_norm(channels, use_layer_norm, layer_norm_affine)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         h = self.conv(x).permute(0, 2, 3, 1)
-        h = self.pointwise2(F.relu(self.pointwise1(self.norm(h)))).permute(0, 3, 1, 2)
+        h = self.pointwise2(self.act(self.pointwise1(self.norm(h)))).permute(0, 3, 1, 2)
         if self.use_residual:
             h = x + h
         return self.out_norm(self.pool(h))
@@ -226,10 +226,11 @@ class ResidualMLPBlock(nn.Module):
         self.use_residual = use_residual
         self.norm = make_layer_norm(hidden_dim, use_layer_norm, layer_norm_affine)
         self.fc1 = nn.Linear(hidden_dim, 4 * hidden_dim)
+        self.act = nn.ReLU()
         self.fc2 = nn.Linear(4 * hidden_dim, hidden_dim)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        h = self.fc2(F.relu(self.fc1(self.norm(x))))
+        h = self.fc2(self.act(self.fc1(self.norm(x))))
         return x + h if self.use_residual else h
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from sb3_vsimba.envs.registration import suite_info
+from sb3_vsimba.envs.registration import ACTION_REPEAT, suite_info
 from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
 
 
@@ -83,7 +83,7 @@ def make_vsimba_env(
         raise ValueError(f"frame_stack must be a positive int (spec: 3), got {frame_stack!r}")
     env_kwargs = dict(env_kwargs or {})
     if gamma is None:
-        gamma = heuristic_discount(suite.episode_length(env_kwargs.get("action_repeat", 2)))
+        gamma = heuristic_discount(suite.episode_length(env_kwargs.get("action_repeat", ACTION_REPEAT)))
     venv: VecEnv = make_vec_env(
         partial(_make_registered_env, env_id),
         n_envs=n_envs,

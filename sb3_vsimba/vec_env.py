@@ -28,9 +28,10 @@ class VecPixelObservation(VecEnvWrapper):
     ``make_vec_env(..., wrapper_class=TerminalFrame)``). ``info["terminal_observation"]`` is then the
     terminal frame, as SB3's buffers and ``VecFrameStack`` expect.
 
-    :param venv: a VecEnv whose envs were made with ``render_mode="rgb_array"`` at ``height x width``
-        (e.g. ``make_vec_env("dm_control/cartpole-swingup-v0", env_kwargs={"render_mode": "rgb_array",
-        "render_kwargs": {"width": 84, "height": 84, "camera_id": 0}})``)
+    :param venv: a VecEnv whose envs were made with ``render_mode="rgb_array"`` at ``height x width``,
+        e.g. ``make_vec_env("shimmy:dm_control/cartpole-swingup-v0", env_kwargs={"render_mode": "rgb_array",
+        "render_kwargs": {"width": 84, "height": 84, "camera_id": 0}})`` (the ``shimmy:`` prefix makes
+        gymnasium import shimmy, which registers the ``dm_control/...`` ids, in worker processes too)
     :param height: rendered frame height
     :param width: rendered frame width
     """

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from stable_baselines3.common.env_checker import check_env
 
-from sb3_vsimba.envs import PAPER_TASKS, SUITES, RenderingUnavailableError
+from sb3_vsimba.envs import PAPER_TASKS, SUITES, RenderingUnavailableError, configure_mujoco_gl
 from sb3_vsimba.envs.adroit import make_adroit_env
 from sb3_vsimba.envs.dmc import make_dmc_env
 from sb3_vsimba.envs.metaworld import CORNER2_POSITION, make_metaworld_env
@@ -89,15 +89,21 @@ def test_mujoco_gl_defaults_to_egl_without_a_display():
     assert result.stdout.strip() == "egl", result.stderr
 
 
-def test_mujoco_gl_is_left_alone_when_set_or_with_a_display():
-    assert run_python(PRINT_GL, MUJOCO_GL="osmesa", DISPLAY=None).stdout.strip() == "osmesa"
-    assert run_python(PRINT_GL, MUJOCO_GL=None, DISPLAY=":0").stdout.strip() == "None"
+def test_mujoco_gl_is_left_alone_when_set_or_with_a_display(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert configure_mujoco_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert configure_mujoco_gl() is None and "MUJOCO_GL" not in os.environ
 
 
-def test_mujoco_gl_set_too_late_warns():
-    result = run_python("import mujoco\n" + PRINT_GL, MUJOCO_GL=None, DISPLAY=None, WAYLAND_DISPLAY=None)
-    assert result.stdout.strip() == "None"
-    assert "can no longer take effect" in result.stderr
+def test_mujoco_gl_set_after_mujoco_chose_its_backend_warns(monkeypatch):
+    assert "mujoco.gl_context" in sys.modules  # this module imported mujoco first
+    for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    with pytest.warns(UserWarning, match=r"mujoco\.gl_context.* was imported before sb3_vsimba"):
+        assert configure_mujoco_gl() is None
+    assert "MUJOCO_GL" not in os.environ
 
 
 def test_a_backend_that_cannot_render_names_the_debian_packages():

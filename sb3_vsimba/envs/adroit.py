@@ -3,7 +3,7 @@
 import gymnasium as gym
 
 from sb3_vsimba.envs.extras import import_extra
-from sb3_vsimba.envs.registration import ADROIT_TASKS, SUITES, unknown_name_error
+from sb3_vsimba.envs.registration import ACTION_REPEAT, ADROIT_TASKS, SUITES, unknown_name_error
 from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
 from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
 
@@ -19,7 +19,7 @@ def make_adroit_env(
     sparse: bool = True,
     image_size: int = 84,
     camera: int | str = DEFAULT_CAMERA,
-    action_repeat: int = 2,
+    action_repeat: int = ACTION_REPEAT,
     shadows: bool = True,
     render_mode: str | None = "rgb_array",
 ) -> gym.Env:

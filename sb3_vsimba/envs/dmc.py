@@ -5,7 +5,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_vsimba.envs.extras import import_extra
-from sb3_vsimba.envs.registration import DMC_TASKS, unknown_name_error
+from sb3_vsimba.envs.registration import ACTION_REPEAT, DMC_TASKS, unknown_name_error
 from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
 from sb3_vsimba.envs.wrappers import ActionRepeat, PixelObservation
 
@@ -39,7 +39,7 @@ def make_dmc_env(
     task: str,
     image_size: int = 84,
     camera: int | str | None = None,
-    action_repeat: int = 2,
+    action_repeat: int = ACTION_REPEAT,
     shadows: bool = True,
     render_mode: str | None = "rgb_array",
 ) -> gym.Env:

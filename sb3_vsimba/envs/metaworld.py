@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_vsimba.envs.extras import import_extra
-from sb3_vsimba.envs.registration import METAWORLD_TASKS, unknown_name_error
+from sb3_vsimba.envs.registration import ACTION_REPEAT, METAWORLD_TASKS, unknown_name_error
 from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
 from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
 
@@ -75,7 +75,7 @@ def make_metaworld_env(
     sparse: bool = False,
     image_size: int = 84,
     camera: int | str = "corner2",
-    action_repeat: int = 2,
+    action_repeat: int = ACTION_REPEAT,
     shadows: bool = True,
     render_mode: str | None = "rgb_array",
 ) -> gym.Env:

@@ -15,6 +15,9 @@ import gymnasium as gym
 
 NAMESPACE = "vsimba"
 
+#: Simulator steps per agent step (spec: action repeat 2 with summed rewards).
+ACTION_REPEAT = 2
+
 #: dm_control.suite.ALL_TASKS without ``lqr`` (unbounded actions and no time limit: no pixel task).
 DMC_TASKS: tuple[tuple[str, str], ...] = (
     ("acrobot", "swingup"), ("acrobot", "swingup_sparse"), ("ball_in_cup", "catch"),
@@ -69,7 +72,7 @@ class SuiteInfo:
     frame_padding: Literal["reset", "zeros"]
     success_metric: bool
 
-    def episode_length(self, action_repeat: int = 2) -> int:
+    def episode_length(self, action_repeat: int = ACTION_REPEAT) -> int:
         """Agent steps per episode: the last agent step may end early when the limit falls inside it."""
         if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
             raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")

@@ -69,7 +69,7 @@ class ActionRepeat(gym.Wrapper):
         return observation, total_reward, terminated, truncated, info
 
 
-class SuccessReward(gym.RewardWrapper):
+class SuccessReward(gym.Wrapper):
     """Sparse reward: 1 if the task succeeded during this agent step, else 0 (spec: reward = success).
 
     Placed outside :class:`ActionRepeat`, so the reward stays in {0, 1} per agent step rather than

@@ -385,19 +385,8 @@ class VSimbaPolicy(BasePolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         encoder = self.make_features_extractor()
-        action_dim = get_action_dim(self.action_space)
-        self.actor = VSimbaActor(
-            self.observation_space,
-            self.action_space,
-            encoder,
-            encoder.features_dim,
-            normalize_images=self.normalize_images,
-            use_layer_norm=self.ablations["use_layer_norm"],
-            layer_norm_affine=self.ablations["layer_norm_affine"],
-            use_residual=self.ablations["use_residual"],
-            **self.actor_kwargs,
-        ).to(self.device)
-        q_networks = VSimbaQNetworks(encoder.features_dim, action_dim, **self.q_networks_kwargs, **self.ablations)
+        self.actor = self.make_actor(encoder).to(self.device)
+        q_networks = self.make_q_networks(encoder.features_dim, get_action_dim(self.action_space))
         self.critic = VSimbaCritic(
             self.observation_space,
             self.action_space,
@@ -412,6 +401,24 @@ class VSimbaPolicy(BasePolicy):
         self.critic.optimizer = self.optimizer_class(
             self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )  # type: ignore[call-arg]
+
+    def make_actor(self, encoder: BaseFeaturesExtractor) -> VSimbaActor:
+        """The actor on the shared encoder; comparison policies (``sb3_vsimba.baselines``) override it."""
+        return VSimbaActor(
+            self.observation_space,
+            self.action_space,
+            encoder,
+            encoder.features_dim,
+            normalize_images=self.normalize_images,
+            use_layer_norm=self.ablations["use_layer_norm"],
+            layer_norm_affine=self.ablations["layer_norm_affine"],
+            use_residual=self.ablations["use_residual"],
+            **self.actor_kwargs,
+        )
+
+    def make_q_networks(self, features_dim: int, action_dim: int) -> VSimbaQNetworks:
+        """The critic heads (the part with a target copy); comparison policies override it."""
+        return VSimbaQNetworks(features_dim, action_dim, **self.q_networks_kwargs, **self.ablations)
 
     @property
     def encoder(self) -> BaseFeaturesExtractor:

@@ -23,6 +23,13 @@ BATCH_SIZE = 256
 N_STEPS = 3
 
 
+class CopyingFrameStack(FrameStackReplayBuffer):
+    """FrameStackReplayBuffer converting batches as SB3 does (a second copy), to separate that saving out."""
+
+    def to_torch(self, array: np.ndarray | th.Tensor, copy: bool = True) -> th.Tensor:
+        return super().to_torch(array, copy=copy)
+
+
 def batches_per_second(sample: Callable[[], object], device: th.device, calls: int) -> float:
     sample()  # warm-up
     if device.type == "cuda":
@@ -50,6 +57,9 @@ def main() -> None:
     buffers: dict[str, NStepReplayBuffer] = {
         "SB3 NStepReplayBuffer": NStepReplayBuffer(args.capacity, observation_space, action_space, **kwargs),
         "FrameStackReplayBuffer": FrameStackReplayBuffer(args.capacity, observation_space, action_space, **kwargs),
+        "FrameStack, SB3's copying to_torch": CopyingFrameStack(
+            args.capacity, observation_space, action_space, **kwargs
+        ),
     }
     if args.storage_device:
         buffers[f"FrameStack, {args.storage_device} storage"] = FrameStackReplayBuffer(

@@ -91,7 +91,7 @@ def make_metaworld_env(
     :param image_size: frame height and width (spec: 84)
     :param camera: camera name or id; the default ``"corner2"`` is moved to :data:`CORNER2_POSITION`
     :param action_repeat: simulator steps per agent step, rewards summed (spec: 2)
-    :param shadows: render shadows (default, the spec's images); ``False`` renders 2-4x faster
+    :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
     """
     if render_mode not in (None, "rgb_array"):

@@ -138,7 +138,7 @@ def resolve_camera(camera: int | str, camera_names: Sequence[str]) -> int:
 
 
 def disable_shadows(model: Any) -> None:
-    """Turn shadows off for renderers created after this call (2-4x faster on CPU, changes the images).
+    """Turn shadows off for renderers created after this call: faster on CPU, different images.
 
     MuJoCo sizes the shadow map when a rendering context is made, so this only affects contexts
     made later; the suite factories call it before the first render.

@@ -13,11 +13,14 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
 from torch.nn import functional as F
 
 from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target
 from sb3_vsimba.policies import (
     CnnPolicy,
@@ -161,12 +164,33 @@ class VSimbaSAC(SAC):
                 stacklevel=2,
             )
             self.n_steps = 1
-        super()._setup_model()
+        n_stack = self._frame_stack_size()
+        if self.replay_buffer_class is None and n_stack is not None:
+            self.replay_buffer_class = FrameStackReplayBuffer
+            self.replay_buffer_kwargs = {
+                "n_stack": n_stack,
+                "n_steps": self.n_steps,
+                "gamma": self.gamma,
+                **self.replay_buffer_kwargs,
+            }
+        with warnings.catch_warnings():
+            if "n_steps" in self.replay_buffer_kwargs:
+                # The buffer gets n_steps explicitly (ours, or SB3's NStepReplayBuffer restored by load()).
+                warnings.filterwarnings("ignore", message=".*n_steps=.* is ignored because a custom")
+            super()._setup_model()
         if self.ent_coef_optimizer is not None:
             # The paper optimises the temperature like every other parameter (AdamW, weight decay included).
             self.ent_coef_optimizer = self.policy.optimizer_class(
                 [self.log_ent_coef], lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
             )  # type: ignore[call-arg]
+
+    def _frame_stack_size(self) -> int | None:
+        """Frames per observation when the env stacks image frames with SB3's ``VecFrameStack`` (or a subclass),
+        else ``None``."""
+        if self.env is None or not is_image_space(self.observation_space, normalized_image=True):
+            return None
+        stacker = unwrap_vec_wrapper(self.env, VecFrameStack)
+        return None if stacker is None else stacker.stacked_obs.n_stack
 
     def _augment(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor | dict[str, th.Tensor]:
         """Random-shift every image of an observation batch (uint8, before any float conversion)."""

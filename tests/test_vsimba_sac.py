@@ -243,3 +243,24 @@ def test_bad_inputs():
     env = RandomImageEnv()
     with pytest.raises(ValueError, match="gSDE"):
         CnnPolicy(env.observation_space, env.action_space, lambda _: 1e-4, use_sde=True)
+
+
+def test_frame_stacked_images_default_to_the_frame_dedup_buffer():
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    from sb3_vsimba.buffers import FrameStackReplayBuffer
+
+    def stacked():
+        return VecFrameStack(DummyVecEnv([lambda: RandomImageEnv(shape=(3, 32, 32), episode_length=7)]), 3, "first")
+
+    model = VSimbaSAC("CnnPolicy", stacked(), buffer_size=200, learning_starts=20, batch_size=4, seed=0)
+    buffer = model.replay_buffer
+    assert isinstance(buffer, FrameStackReplayBuffer)
+    assert (buffer.n_stack, buffer.n_steps, buffer.gamma) == (3, 3, model.gamma)
+    model.learn(40)
+    assert model._n_updates == 20
+    explicit = VSimbaSAC("CnnPolicy", stacked(), buffer_size=50, replay_buffer_class=ReplayBuffer)
+    assert type(explicit.replay_buffer) is ReplayBuffer
+    assert isinstance(small_model().replay_buffer, NStepReplayBuffer)  # no frame stacker: SB3's n-step buffer
+    assert not isinstance(small_model().replay_buffer, FrameStackReplayBuffer)

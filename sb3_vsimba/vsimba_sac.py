@@ -14,7 +14,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
 from torch.nn import functional as F
@@ -200,6 +200,64 @@ class VSimbaSAC(SAC):
             return {k: random_shift(v, self.image_pad) if v.dim() == 4 else v for k, v in obs.items()}
         return random_shift(obs, self.image_pad) if obs.dim() == 4 else obs
 
+    def _critic_loss(
+        self,
+        features: th.Tensor,
+        next_features: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        discounts: th.Tensor,
+        dones: th.Tensor,
+        alpha: th.Tensor,
+    ) -> th.Tensor:
+        """The critic loss on encoder features: cross-entropy to the projected soft categorical TD target of the
+        current actor and temperature and the target head (spec, "Losses"), or the MSE to the scalar target."""
+        q_networks = self.critic.q_networks
+        with th.no_grad():
+            next_actions, next_log_prob = self.actor.action_log_prob_from_features(next_features)
+            next_outputs = self.critic_target(next_features, next_actions)
+            entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
+            if q_networks.categorical:
+                # Clipped double Q on distributions: the head with the lower expected value, per sample.
+                lowest = self.critic_target.expected(next_outputs).argmin(dim=0)
+                next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
+                next_probs = F.softmax(next_logits, dim=-1)
+                target = categorical_td_target(rewards, discounts, dones, next_probs, entropy_bonus, q_networks.support)
+            else:
+                next_q = self.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
+                target = rewards + discounts * (1.0 - dones) * (next_q + entropy_bonus)
+        outputs = q_networks(features, actions)
+        if q_networks.categorical:
+            return th.stack([categorical_loss(logits, target) for logits in outputs]).sum()
+        return th.stack([F.mse_loss(q, target) for q in outputs]).sum()
+
+    def critic_loss(self, replay_data: ReplayBufferSamples, augment: bool = True) -> th.Tensor:
+        """The critic (and encoder) loss of :meth:`train` on a replay batch, with the current networks and
+        temperature; differentiable with respect to the encoder and critic head (e.g. for
+        :func:`sb3_vsimba.diagnostics.sharpness`). It samples actions (and shifts) from torch's global RNG.
+
+        :param replay_data: a batch from the replay buffer
+        :param augment: apply the random shift as in training
+        """
+        prepare = self._augment if augment else (lambda obs: obs)
+        encoder = self.critic.features_extractor
+        features = self.critic.extract_features(prepare(replay_data.observations), encoder)
+        with th.no_grad():
+            next_features = self.critic.extract_features(prepare(replay_data.next_observations), encoder)
+        discounts = self._discounts(replay_data)
+        alpha = self._ent_coef()
+        return self._critic_loss(
+            features, next_features, replay_data.actions, replay_data.rewards, discounts, replay_data.dones, alpha
+        )
+
+    def _discounts(self, replay_data: ReplayBufferSamples) -> th.Tensor:
+        if replay_data.discounts is not None:
+            return replay_data.discounts
+        return th.full_like(replay_data.rewards, self.gamma)
+
+    def _ent_coef(self) -> th.Tensor:
+        return th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
@@ -207,24 +265,60 @@ class VSimbaSAC(SAC):
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
 
-        actor_params = self.actor.optimizer.param_groups[0]["params"]
-        encoder = self.critic.features_extractor
-        q_networks = self.critic.q_networks
         logs: dict[str, list[th.Tensor]] = {
             k: [] for k in ("actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean")
         }
         if self.ent_coef_optimizer is not None:
             logs["ent_coef_loss"] = []
 
+        try:
+            self._train_steps(gradient_steps, batch_size, logs)
+        except ValueError as error:
+            # torch.distributions rejects NaN means/stds: the first place a non-finite actor shows.
+            if "invalid values" not in str(error):
+                raise
+            self._raise_non_finite(f"the actor's action distribution ({error.args[0].splitlines()[0]})")
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        # One host synchronisation per train() call, for all logged scalars together.
+        means = th.stack([th.stack(v).float().mean() for v in logs.values()]).cpu().tolist()
+        for key, value in zip(logs, means, strict=True):
+            self.logger.record(f"train/{key}", value)
+        if not np.all(np.isfinite(means)):
+            self._raise_non_finite(", ".join(k for k, v in zip(logs, means, strict=True) if not np.isfinite(v)))
+
+    def _raise_non_finite(self, what: str) -> None:
+        """Stop training on a non-finite value, naming it and the parameter groups that went non-finite."""
+        groups = {
+            "encoder": self.critic.features_extractor.parameters(),
+            "actor": self.policy.actor_parameters(),
+            "critic": self.critic.q_networks.parameters(),
+            "critic_target": self.critic_target.parameters(),
+        }
+        if self.log_ent_coef is not None:
+            groups["log_ent_coef"] = [self.log_ent_coef]
+        bad_params = [name for name, params in groups.items() if not all(th.isfinite(p).all() for p in params)]
+        raise FloatingPointError(
+            f"Non-finite training values at update {self._n_updates} (env step {self.num_timesteps}): "
+            f"{what}; non-finite parameters in: {', '.join(bad_params) or 'none'}. "
+            "Check the rewards and observations (sb3_vsimba's reward scaling, VecCheckNan) and the learning rate."
+        )
+
+    def _train_steps(self, gradient_steps: int, batch_size: int, logs: dict[str, list[th.Tensor]]) -> None:
+        """The gradient steps of :meth:`train`, in the spec's order, collecting the logged scalars as tensors."""
+        actor_params = self.actor.optimizer.param_groups[0]["params"]
+        encoder = self.critic.features_extractor
+        q_networks = self.critic.q_networks
         for gradient_step in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            discounts = data.discounts if data.discounts is not None else th.full_like(data.rewards, self.gamma)
+            discounts = self._discounts(data)
             features = self.critic.extract_features(self._augment(data.observations), encoder)
             with th.no_grad():
                 next_features = self.critic.extract_features(self._augment(data.next_observations), encoder)
 
             # 1. Actor, on detached features; only the actor's weights get gradients.
-            alpha = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+            alpha = self._ent_coef()
             actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
             q_pi = q_networks.q_values(features.detach(), actions_pi).min(dim=0).values
             actor_loss = (alpha * log_prob - q_pi).mean()
@@ -240,35 +334,14 @@ class VSimbaSAC(SAC):
                 ent_coef_loss.backward()
                 self.ent_coef_optimizer.step()
                 logs["ent_coef_loss"].append(ent_coef_loss.detach())
-                alpha = th.exp(self.log_ent_coef.detach())
+                alpha = self._ent_coef()
 
             # 3. Critic and encoder, towards the target of the new actor and temperature.
-            with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob_from_features(next_features)
-                next_outputs = self.critic_target(next_features, next_actions)
-                entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
-                if q_networks.categorical:
-                    # Clipped double Q on distributions: the head with the lower expected value, per sample.
-                    lowest = self.critic_target.expected(next_outputs).argmin(dim=0)
-                    next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
-                    target = categorical_td_target(
-                        data.rewards,
-                        discounts,
-                        data.dones,
-                        F.softmax(next_logits, dim=-1),
-                        entropy_bonus,
-                        q_networks.support,
-                    )
-                else:
-                    next_q = self.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
-                    target = data.rewards + discounts * (1.0 - data.dones) * (next_q + entropy_bonus)
-            outputs = q_networks(features, data.actions)
-            if q_networks.categorical:
-                critic_loss = sum(categorical_loss(logits, target) for logits in outputs)
-            else:
-                critic_loss = sum(F.mse_loss(q, target) for q in outputs)
+            critic_loss = self._critic_loss(
+                features, next_features, data.actions, data.rewards, discounts, data.dones, alpha
+            )
             self.critic.optimizer.zero_grad()
-            critic_loss.backward()  # type: ignore[union-attr]
+            critic_loss.backward()
             self.critic.optimizer.step()
 
             # 4. Target critic head.
@@ -277,17 +350,10 @@ class VSimbaSAC(SAC):
                     th._foreach_lerp_(list(self.critic_target.parameters()), list(q_networks.parameters()), self.tau)
 
             logs["actor_loss"].append(actor_loss.detach())
-            logs["critic_loss"].append(critic_loss.detach())  # type: ignore[union-attr]
+            logs["critic_loss"].append(critic_loss.detach())
             logs["ent_coef"].append(alpha.reshape(()))
             logs["entropy"].append(entropy)
             logs["q_mean"].append(q_pi.detach().mean())
-
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        # One host synchronisation per train() call, for all logged scalars together.
-        means = th.stack([th.stack(v).float().mean() for v in logs.values()]).cpu().tolist()
-        for key, value in zip(logs, means, strict=True):
-            self.logger.record(f"train/{key}", value)
 
     def _store_transition(
         self,

@@ -264,3 +264,41 @@ def test_frame_stacked_images_default_to_the_frame_dedup_buffer():
     assert type(explicit.replay_buffer) is ReplayBuffer
     assert isinstance(small_model().replay_buffer, NStepReplayBuffer)  # no frame stacker: SB3's n-step buffer
     assert not isinstance(small_model().replay_buffer, FrameStackReplayBuffer)
+
+
+def test_non_finite_parameter_stops_training_with_a_clear_message():
+    model = small_model(image_pad=0)
+    model.learn(10)
+    model.replay_buffer.sample = lambda *args, **kwargs: fixed_batch(model)
+    with th.no_grad():
+        model.critic.q_networks.heads[0].out.bias[0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"update 0 .*non-finite parameters in: .*critic"):
+        model.train(1, 8)
+
+
+def test_non_finite_reward_is_named():
+    model = small_model(image_pad=0)
+    model.learn(10)
+    batch = fixed_batch(model)
+    batch.rewards[0] = float("nan")
+    model.replay_buffer.sample = lambda *args, **kwargs: batch
+    with pytest.raises(FloatingPointError, match=r"critic_loss; non-finite parameters in: encoder, critic"):
+        model.train(1, 8)
+
+
+def test_critic_loss_method_matches_train():
+    model = small_model(image_pad=0)
+    model.learn(10)
+    batch = fixed_batch(model)
+    model.replay_buffer.sample = lambda *args, **kwargs: batch
+    model.log_ent_coef.requires_grad_(False)
+    model.ent_coef_optimizer = None  # keep alpha fixed between the two evaluations
+    model.ent_coef_tensor = th.tensor(0.01)
+    th.manual_seed(5)
+    model.actor.action_log_prob_from_features(th.zeros(8, model.policy.encoder.features_dim))  # as train's actor step
+    loss = model.critic_loss(batch, augment=False)
+    assert loss.requires_grad
+    model.actor.optimizer.step = lambda *a, **k: None  # train's critic target then uses the same actor
+    th.manual_seed(5)
+    model.train(1, 8)
+    assert model.logger.name_to_value["train/critic_loss"] == pytest.approx(loss.item(), rel=1e-5)

@@ -1,0 +1,280 @@
+"""``python -m sb3_vsimba.train`` (``sb3-vsimba train``): rl-zoo3's trainer with ``vsimba_sac`` registered (issue 4).
+
+Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--eval-episodes``, ``--save-freq``,
+``-tb``, ``-f``, ``--hyperparams``, ``-P``, ``-optimize``, ``--storage``, ``--study-name``, ...). What differs from
+``python -m rl_zoo3.train``:
+
+- ``--algo`` defaults to ``vsimba_sac`` and ``--eval-episodes`` to 10 (the paper's protocol);
+- hyperparameters come from ``zoo_hyperparams/<algo>.yml`` of this repository when it has the env (``-conf``
+  overrides; other envs keep rl-zoo's own files);
+- a ``vsimba/...`` env is built by :func:`~sb3_vsimba.make_vsimba_env`, see :class:`VSimbaExperimentManager`;
+- evaluation uses :class:`~sb3_vsimba.callbacks.VSimbaEvalCallback` (success at any step, env-step x-axis, CSV);
+- ``-optimize`` samples the V-Simba search space of :mod:`sb3_vsimba.hyperparams_opt`.
+
+rl-zoo3 has no plugin hook for algorithms: :func:`register` extends its tables the way its documentation does
+for SBX (``rl_zoo3.ALGOS[name] = cls``), plus its Optuna sampler tables and the experiment manager that
+``rl_zoo3.train.train`` instantiates.
+"""
+
+import sys
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import rl_zoo3
+import rl_zoo3.train
+import yaml
+from rl_zoo3.callbacks import SaveVecNormalizeCallback
+from rl_zoo3.exp_manager import ExperimentManager
+from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+from rl_zoo3.utils import get_class_by_name
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import NStepReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, ProgressBarCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_vsimba.callbacks import VSimbaEvalCallback
+from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
+from sb3_vsimba.envs import ENV_IDS, suite_info
+from sb3_vsimba.hyperparams_opt import convert_vsimba_sac_params, sample_vsimba_sac_params
+from sb3_vsimba.vec_env import VecReturnScaling
+from sb3_vsimba.vsimba_sac import VSimbaSAC
+
+#: The name of VSimbaSAC in rl-zoo3 (``--algo vsimba_sac``).
+ALGO = "vsimba_sac"
+
+#: This repository's rl-zoo3 configuration folder, one YAML per algorithm.
+ZOO_HYPERPARAMS = Path(__file__).resolve().parent.parent / "zoo_hyperparams"
+
+#: The small DMC tasks that a CPU user tries first (issue 8), configured beside the paper's 29 tasks.
+DEMO_TASKS: tuple[str, ...] = tuple(
+    f"vsimba/dmc-{task}-v0"
+    for task in ("cartpole-balance", "cartpole-swingup", "cup-catch", "finger-spin", "walker-walk")
+)
+
+#: Added to ``--seed`` for evaluation envs, so that they do not replay the training envs' initial states.
+EVAL_SEED_OFFSET = 1000
+
+#: Arguments put before the user's, which therefore override them (argparse keeps an option's last value).
+DEFAULT_ARGS: tuple[str, ...] = ("--algo", ALGO, "--eval-episodes", "10")
+
+
+def _zoo_has_config(algo: str) -> bool:
+    return (Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml").is_file()
+
+
+def default_config(algo: str, env_id: str) -> str | None:
+    """The YAML file to read ``algo``'s hyperparameters for ``env_id`` from, when it is not rl-zoo's own.
+
+    :param algo: rl-zoo algorithm name, e.g. ``"vsimba_sac"``
+    :param env_id: gymnasium id
+    :return: ``zoo_hyperparams/<algo>.yml`` when it configures ``env_id`` (or rl-zoo has no file for ``algo``,
+        so that rl-zoo's error names the file), ``None`` to keep rl-zoo's default
+    """
+    ours = ZOO_HYPERPARAMS / f"{algo}.yml"
+    if ours.is_file():
+        with ours.open() as file:
+            if env_id in (yaml.safe_load(file) or {}) or not _zoo_has_config(algo):
+                return str(ours)
+    elif not _zoo_has_config(algo):
+        raise FileNotFoundError(
+            f"No hyperparameters for --algo {algo}: {ours} does not exist (sb3-vsimba reads zoo_hyperparams/ of its "
+            "source checkout). Pass the YAML file with -conf PATH."
+        )
+    return None
+
+
+class VSimbaExperimentManager(ExperimentManager):
+    """rl-zoo3's ``ExperimentManager`` that builds ``vsimba/...`` envs with the paper's pipeline.
+
+    rl-zoo3 wraps ``VecNormalize`` *below* ``VecFrameStack`` (``normalize`` then ``frame_stack``). SB3's
+    off-policy algorithms store ``get_original_obs()`` of that ``VecNormalize`` in the replay buffer, which there
+    is a single unstacked frame, not the stack the policy saw. For a ``vsimba/...`` id this manager builds instead
+    ``make_vsimba_env``'s order: pixels, action repeat and time limit per env, ``Monitor`` (the run folder's
+    ``*.monitor.csv``), frame stack with the suite's reset padding, then :class:`~sb3_vsimba.vec_env.VecReturnScaling`
+    outermost, so the buffer stores uint8 stacks and raw rewards and the spec's scale is applied at sampling.
+
+    Extra YAML keys for ``vsimba/...`` ids:
+
+    - ``reward_scaling`` (default true): the spec's ``VecReturnScaling``, with the model's discount; its
+      statistics are saved as ``vecnormalize.pkl`` (rl-zoo's name) and reloaded by ``-i`` to continue training.
+      rl-zoo's ``normalize`` is refused (it would sit below the frame stack);
+    - ``gamma`` may be left out: it is then the suite's heuristic discount (paper Table 3), written to the run's
+      ``config.yml``;
+    - ``frame_stack`` (rl-zoo's key) is the number of stacked frames (the paper's 3);
+    - ``replay_buffer_class`` may be a dotted path (``sb3_vsimba.buffers.FrameStackReplayBuffer``); an n-step
+      buffer's ``replay_buffer_kwargs`` get the model's ``gamma`` unless they set one, as SB3 does for its own.
+
+    Evaluation envs are built the same way, seeded ``seed + EVAL_SEED_OFFSET``, without monitor files, with a
+    frozen ``VecReturnScaling`` whose statistics SB3 copies from the training env before each evaluation.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if kwargs.get("config") is None:
+            config = default_config(self.algo, self.env_name.gym_id)
+            if config is not None:
+                self.config = config
+        self.reward_scaling = False
+        self.gamma: float | None = None
+
+    @property
+    def is_vsimba_env(self) -> bool:
+        """Whether the env is a ``vsimba/...`` id (built with ``make_vsimba_env``)."""
+        return self.env_name.gym_id in ENV_IDS
+
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        hyperparams, saved_hyperparams = super().read_hyperparameters()
+        if self.is_vsimba_env and "gamma" not in hyperparams:
+            env_kwargs = self.env_kwargs or hyperparams.get("env_kwargs") or {}
+            episode_length = suite_info(self.env_name.gym_id).episode_length(env_kwargs.get("action_repeat", 2))
+            hyperparams["gamma"] = heuristic_discount(episode_length)
+            saved_hyperparams = OrderedDict(sorted({**saved_hyperparams, "gamma": hyperparams["gamma"]}.items()))
+            print(
+                f"gamma = {hyperparams['gamma']}: the heuristic discount for {episode_length} agent steps per episode"
+            )
+        return hyperparams, saved_hyperparams
+
+    def _preprocess_hyperparams(
+        self, hyperparams: dict[str, Any]
+    ) -> tuple[dict[str, Any], Callable | None, list[BaseCallback], Callable | None]:
+        env_id = self.env_name.gym_id
+        reward_scaling = hyperparams.pop("reward_scaling", self.is_vsimba_env)
+        if reward_scaling and not self.is_vsimba_env:
+            raise ValueError(
+                f"reward_scaling is the V-Simba pipeline's VecReturnScaling, for vsimba/... ids only; {env_id} is "
+                "built by rl-zoo: use its `normalize` key instead."
+            )
+        buffer_class = hyperparams.get("replay_buffer_class")
+        if isinstance(buffer_class, str) and "." in buffer_class:
+            hyperparams["replay_buffer_class"] = get_class_by_name(buffer_class)
+        hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        if self.is_vsimba_env:
+            if self.normalize:
+                raise ValueError(
+                    f"`normalize` would put a VecNormalize below the frame stack of {env_id}, so the replay buffer "
+                    "would store single frames. Remove it and use `reward_scaling: true` (the spec's scaler, above "
+                    "the frame stack)."
+                )
+            if env_wrapper is not None:
+                raise ValueError(
+                    f"`env_wrapper` is not supported for {env_id}: make_vsimba_env builds its per-env wrappers. "
+                    "Use `vec_env_wrapper` (applied above the frame stack, below reward scaling)."
+                )
+        self.reward_scaling = bool(reward_scaling)
+        self.gamma = hyperparams.get("gamma")
+        buffer_class = hyperparams.get("replay_buffer_class")
+        if isinstance(buffer_class, type) and issubclass(buffer_class, NStepReplayBuffer) and self.gamma is not None:
+            hyperparams["replay_buffer_kwargs"] = {"gamma": self.gamma, **hyperparams.get("replay_buffer_kwargs", {})}
+        return hyperparams, env_wrapper, callbacks, vec_env_wrapper
+
+    def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
+        if not self.is_vsimba_env:
+            return super().create_envs(n_envs, eval_env=eval_env, no_log=no_log)
+        venv, _ = make_vsimba_env(
+            self.env_name.gym_id,
+            n_envs=n_envs,
+            seed=self.seed + EVAL_SEED_OFFSET if eval_env else self.seed,
+            vec_env_cls=self.vec_env_class,
+            frame_stack=self.frame_stack or 1,
+            reward_scaling=False,
+            env_kwargs=self.eval_env_kwargs if eval_env else self.env_kwargs,
+            vec_env_kwargs=self.vec_env_kwargs,
+            monitor_dir=None if eval_env or no_log else self.save_path,
+        )
+        if self.vec_env_wrapper is not None:
+            venv = self.vec_env_wrapper(venv)
+        if self.reward_scaling:
+            venv = self._return_scaling(venv, eval_env)
+        return venv
+
+    def _return_scaling(self, venv: VecEnv, eval_env: bool) -> VecReturnScaling:
+        """``VecReturnScaling`` over ``venv``: the statistics of the agent given with ``-i``, else fresh ones."""
+        stats_path = Path(self.trained_agent).parent / self.env_name / "vecnormalize.pkl"
+        if self.continue_training and stats_path.is_file():
+            print(f"Loading reward-scaling statistics from {stats_path}")
+            scaling = VecReturnScaling.load(str(stats_path), venv)
+            if not isinstance(scaling, VecReturnScaling):
+                raise TypeError(
+                    f"{stats_path} holds a {type(scaling).__name__}, not V-Simba's VecReturnScaling: it comes from a "
+                    "run with another reward normalisation; continue it with that configuration."
+                )
+        else:
+            assert self.gamma is not None, "read_hyperparameters sets gamma for vsimba/... ids"
+            scaling = VecReturnScaling(venv, gamma=self.gamma)
+        if eval_env:
+            scaling.training = False
+            scaling.norm_reward = False
+        return scaling
+
+    def create_callbacks(self) -> None:
+        """rl-zoo3's callbacks (progress bar, checkpoints, evaluation) with :class:`VSimbaEvalCallback`.
+
+        Rewritten rather than extended because rl-zoo3 builds SB3's ``EvalCallback`` inside this method.
+        """
+        if self.show_progress:
+            self.callbacks.append(ProgressBarCallback())
+        if self.save_freq > 0:
+            # Frequencies count calls, one per step of all envs together.
+            self.save_freq = max(self.save_freq // self.n_envs, 1)
+            self.callbacks.append(
+                CheckpointCallback(
+                    save_freq=self.save_freq, save_path=self.save_path, name_prefix="rl_model", verbose=1
+                )
+            )
+        if self.eval_freq > 0 and not self.optimize_hyperparameters:
+            self.eval_freq = max(self.eval_freq // self.n_envs, 1)
+            if self.verbose > 0:
+                print("Creating test environment")
+            self.callbacks.append(
+                VSimbaEvalCallback(
+                    self.create_envs(self.n_eval_envs, eval_env=True),
+                    callback_on_new_best=SaveVecNormalizeCallback(save_freq=1, save_path=self.params_path),
+                    best_model_save_path=self.save_path,
+                    n_eval_episodes=self.n_eval_episodes,
+                    log_path=self.save_path,
+                    eval_freq=self.eval_freq,
+                    deterministic=self.deterministic_eval,
+                    verbose=min(self.verbose, 1),
+                )
+            )
+
+    def save_trained_model(self, model: BaseAlgorithm) -> None:
+        super().save_trained_model(model)
+        scaling = model.get_vec_normalize_env()
+        if self.reward_scaling and scaling is not None:
+            scaling.save(str(Path(self.params_path) / "vecnormalize.pkl"))
+
+
+def register() -> None:
+    """Register ``vsimba_sac`` with rl-zoo3: its algorithm table, Optuna search space and experiment manager.
+
+    Idempotent. ``rl_zoo3.train`` / ``rl_zoo3.exp_manager`` / ``rl_zoo3.enjoy`` share the ``ALGOS`` dict that is
+    extended here, as in rl-zoo3's SBX guide.
+    """
+    rl_zoo3.ALGOS[ALGO] = VSimbaSAC
+    HYPERPARAMS_SAMPLER[ALGO] = sample_vsimba_sac_params
+    HYPERPARAMS_CONVERTER[ALGO] = convert_vsimba_sac_params
+    rl_zoo3.train.ExperimentManager = VSimbaExperimentManager
+
+
+def train(argv: Sequence[str] | None = None) -> None:
+    """Run rl-zoo3's trainer with V-Simba registered and :data:`DEFAULT_ARGS` in front of ``argv``.
+
+    :param argv: command-line arguments (``sys.argv[1:]`` when ``None``), e.g.
+        ``["--env", "vsimba/dmc-cheetah-run-v0", "--seed", "0"]``
+    """
+    register()
+    user_args = list(sys.argv[1:] if argv is None else argv)
+    saved_argv = sys.argv
+    # rl_zoo3.train.train() parses sys.argv itself.
+    sys.argv = [saved_argv[0] if saved_argv else "sb3-vsimba", *DEFAULT_ARGS, *user_args]
+    try:
+        rl_zoo3.train.train()
+    finally:
+        sys.argv = saved_argv
+
+
+if __name__ == "__main__":
+    train()

@@ -96,10 +96,14 @@ FRAME_BUFFER = [
 ]
 
 
-@pytest.mark.parametrize("buffer", ["default", "frame-dedup"])
+@pytest.mark.parametrize("buffer", ["vsimba-default", "named-in-hyperparams"])
 def test_reward_scaling_and_stored_frames_under_the_cli(monkeypatch, tmp_path, buffer):
     steps = EPISODE + 15  # crosses one episode end (a truncation)
-    hyperparams = ["buffer_size:500", "learning_starts:100000", *(FRAME_BUFFER if buffer == "frame-dedup" else [])]
+    hyperparams = [
+        "buffer_size:500",
+        "learning_starts:100000",
+        *(FRAME_BUFFER if buffer == "named-in-hyperparams" else []),
+    ]
     argv = ["--env", ENV_ID, "-f", str(tmp_path), "--seed", "0", "--eval-freq", "-1", "-n", str(steps)]
     _, model = build(monkeypatch, [*argv, "--env-kwargs", f"action_repeat:{REPEAT}", "--hyperparams", *hyperparams])
 
@@ -108,10 +112,10 @@ def test_reward_scaling_and_stored_frames_under_the_cli(monkeypatch, tmp_path, b
     assert type(scaling) is VecReturnScaling and isinstance(scaling.venv, VecPaddedFrameStack)
     assert model.get_vec_normalize_env() is scaling
     assert model.gamma == scaling.gamma == pytest.approx(GAMMA)
+    # VSimbaSAC's default for frame stacks, or named in the YAML / --hyperparams (a dotted path).
     buffer_ = model.replay_buffer
+    assert isinstance(buffer_, FrameStackReplayBuffer) and buffer_.n_stack == 3
     assert buffer_.gamma == pytest.approx(GAMMA) and buffer_.n_steps == 3
-    if buffer == "frame-dedup":
-        assert isinstance(buffer_, FrameStackReplayBuffer)
 
     recorder = Recorder()
     model.learn(steps, callback=recorder)

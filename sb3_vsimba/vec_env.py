@@ -187,7 +187,10 @@ class VecReturnScaling(VecNormalize):
         return max(float(np.sqrt(self.ret_rms.var + self.epsilon)), self.ret_rms.abs_max / self.support_bound)
 
     def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
-        """Scale rewards with the current statistics (does not update them)."""
+        """Scale rewards with the current statistics (does not update them); unchanged when ``norm_reward`` is
+        False, as in ``VecNormalize``."""
+        if not self.norm_reward:
+            return reward
         return (reward / self.reward_scale).astype(np.float32)
 
     def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:

@@ -286,3 +286,14 @@ def test_vec_pixel_observation_renders_in_subprocesses():
 def test_vec_pixel_observation_needs_rgb_array_rendering():
     with pytest.raises(ValueError, match="render_mode='rgb_array'"):
         VecPixelObservation(scripted_venv())
+
+
+def test_return_scaling_off_leaves_rewards_raw():
+    venv = VecReturnScaling(scripted_venv(20), gamma=0.9)
+    venv.reset()
+    for _ in range(10):
+        venv.step(np.zeros((2, 1), dtype=np.float32))
+    raw = np.array([1.5, -2.0], dtype=np.float32)
+    assert not np.allclose(venv.normalize_reward(raw), raw)
+    venv.norm_reward = False
+    np.testing.assert_array_equal(venv.normalize_reward(raw), raw)

@@ -5,6 +5,7 @@ Importing the package registers the ``vsimba/...`` environment ids (see ``sb3_vs
 
 from sb3_vsimba import envs
 from sb3_vsimba.buffers import FrameStackReplayBuffer
+from sb3_vsimba.callbacks import VSimbaEvalCallback
 from sb3_vsimba.env_util import VSimbaEnv, heuristic_discount, make_vsimba_env
 from sb3_vsimba.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, VSimbaPolicy
 from sb3_vsimba.torch_layers import SimbaStateExtractor, VSimbaCombinedExtractor, VSimbaEncoder
@@ -21,6 +22,7 @@ __all__ = [
     "VSimbaCombinedExtractor",
     "VSimbaEncoder",
     "VSimbaEnv",
+    "VSimbaEvalCallback",
     "VSimbaPolicy",
     "VSimbaSAC",
     "VecPaddedFrameStack",

@@ -22,13 +22,16 @@ from sb3_vsimba import VSimbaSAC, heuristic_discount
 from sb3_vsimba.vec_env import VecReturnScaling
 
 
-def run(seed: int, timesteps: int, eval_freq: int) -> list[tuple[int, float]]:
+def run(seed: int, timesteps: int, eval_freq: int, log_dir: str | None) -> list[tuple[int, float]]:
     gamma = heuristic_discount(200)
     env = VecReturnScaling(make_vec_env("Pendulum-v1", n_envs=1, seed=seed), gamma=gamma)
     # EvalCallback syncs the scaler's statistics into the eval env, so it carries a frozen one; the returns it
     # reports come from the Monitor below it, in raw reward units.
     eval_env = VecReturnScaling(make_vec_env("Pendulum-v1", n_envs=1, seed=seed + 1000), training=False, gamma=gamma)
-    callback = EvalCallback(eval_env, n_eval_episodes=10, eval_freq=eval_freq, deterministic=True, verbose=0)
+    log_path = None if log_dir is None else f"{log_dir}/seed{seed}"
+    callback = EvalCallback(
+        eval_env, n_eval_episodes=10, eval_freq=eval_freq, deterministic=True, log_path=log_path, verbose=1
+    )
     model = VSimbaSAC("MlpPolicy", env, gamma=gamma, seed=seed, verbose=0)
     start = time.time()
     model.learn(timesteps, callback=callback)
@@ -44,9 +47,10 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=2_000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=None, help="CSV file for the curves")
+    parser.add_argument("--log-dir", default=None, help="EvalCallback log folder (evaluations.npz per seed)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    curves = {seed: run(seed, args.timesteps, args.eval_freq) for seed in args.seeds}
+    curves = {seed: run(seed, args.timesteps, args.eval_freq, args.log_dir) for seed in args.seeds}
     steps = [t for t, _ in curves[args.seeds[0]]]
     mean_curve = np.mean([[r for _, r in c] for c in curves.values()], axis=0)
     print("mean over seeds: " + ", ".join(f"{t}: {r:.0f}" for t, r in zip(steps, mean_curve, strict=True)))

@@ -10,6 +10,7 @@ from typing import Literal
 
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
@@ -86,6 +87,14 @@ class VecPaddedFrameStack(VecFrameStack):
     def __init__(self, venv: VecEnv, n_stack: int = 3, padding: Literal["reset", "zeros"] = "reset") -> None:
         if padding not in ("reset", "zeros"):
             raise ValueError(f"padding must be 'reset' (copies of the reset frame) or 'zeros', got {padding!r}")
+        if isinstance(n_stack, bool) or not isinstance(n_stack, (int, np.integer)) or n_stack < 1:
+            raise ValueError(f"n_stack must be a positive int (spec: 3), got {n_stack!r}")
+        space = venv.observation_space
+        if is_image_space(space, check_channels=False) and not is_image_space_channels_first(space):  # type: ignore[arg-type]
+            raise ValueError(
+                f"VecPaddedFrameStack stacks channel-first frames (C, H, W) on their first axis; these frames are "
+                f"{space.shape}, channel-last: wrap the VecEnv in SB3's VecTransposeImage first."
+            )
         super().__init__(venv, n_stack, channels_order="first")
         self.padding = padding
 
@@ -186,12 +195,33 @@ class VecReturnScaling(VecNormalize):
         """The current divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)``."""
         return max(float(np.sqrt(self.ret_rms.var + self.epsilon)), self.ret_rms.abs_max / self.support_bound)
 
+    def _update_reward(self, reward: np.ndarray) -> None:
+        """Update G and its statistics, refusing a reward that would make them non-finite: they scale every
+        later sample, so one NaN (or a reward whose square overflows) would silently spoil the rest of the run."""
+        if not np.isfinite(reward).all():
+            env = int(np.flatnonzero(~np.isfinite(reward))[0])
+            raise ValueError(
+                f"VecReturnScaling got the reward {reward[env]} from env {env}: rewards must be finite. "
+                "make_vsimba_env(..., check_nan=True) (SB3's VecCheckNan) reports where a NaN first appears."
+            )
+        previous = self.ret_rms.copy(), self.returns.copy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            super()._update_reward(reward)
+        if not (np.isfinite(self.ret_rms.var) and np.isfinite(self.ret_rms.mean) and np.isfinite(self.returns).all()):
+            self.ret_rms, self.returns = previous
+            largest = float(np.max(np.abs(self.returns * self.gamma + reward)))
+            raise ValueError(
+                f"The rewards {reward.tolist()} overflow the return statistics (|G| = {largest:.3g}, var_G is "
+                "computed from G^2): rescale the env's rewards so that |G| stays well below 1e150."
+            )
+
     def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
         """Scale rewards with the current statistics (does not update them); unchanged when ``norm_reward`` is
         False, as in ``VecNormalize``."""
         if not self.norm_reward:
             return reward
-        return (reward / self.reward_scale).astype(np.float32)
+        # In float64: NumPy would cast the divisor to a float32 reward's dtype, where a scale above 3.4e38 is inf.
+        return (np.asarray(reward, dtype=np.float64) / self.reward_scale).astype(np.float32)
 
     def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:
         """Undo :meth:`normalize_reward` with the current statistics."""

@@ -18,6 +18,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer, NStepReplayBuffer
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 Storage = np.ndarray | th.Tensor
@@ -329,7 +330,32 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         if stacks.shape != (self.n_envs, *self.obs_shape):
             expected = (self.n_envs, *self.obs_shape)
             raise ValueError(f"{name} has shape {stacks.shape}, expected (n_envs, *obs_shape) = {expected}")
+        dtype = self._last_next_obs.dtype
+        if not np.can_cast(stacks.dtype, dtype, "safe"):
+            raise TypeError(
+                f"{name} has dtype {stacks.dtype}, but the buffer stores {dtype} frames (a cast would wrap or truncate "
+                "values): pass observations of the observation space's dtype."
+            )
         return stacks
+
+    def _check_step(self, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: list[dict]) -> None:
+        """Refuse a transition's action, reward, done or infos before ``add`` stores anything of it."""
+        if np.size(action) != self.n_envs * self.action_dim:
+            raise ValueError(
+                f"action has shape {np.shape(action)}, expected (n_envs, action_dim) = {(self.n_envs, self.action_dim)}"
+            )
+        for name, value in (("reward", reward), ("done", done)):
+            if np.shape(value) != (self.n_envs,):
+                raise ValueError(f"{name} has shape {np.shape(value)}, expected (n_envs,) = ({self.n_envs},)")
+        if len(infos) != self.n_envs:
+            raise ValueError(f"infos has {len(infos)} dicts, expected one per env ({self.n_envs})")
+        with np.errstate(over="ignore"):
+            overflows = np.isfinite(reward) & ~np.isfinite(np.asarray(reward, dtype=self.rewards.dtype))
+        if overflows.any():
+            raise ValueError(
+                f"The reward {np.asarray(reward)[overflows][0]} overflows the buffer's {self.rewards.dtype} storage: "
+                "rescale the env's rewards."
+            )
 
     def add(
         self,
@@ -342,6 +368,7 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
     ) -> None:
         obs = self._as_stacks(obs, "obs")
         next_obs = self._as_stacks(next_obs, "next_obs")
+        self._check_step(action, reward, done, infos)
         obs_frames, next_frames = self._split(obs), self._split(next_obs)
         shifted = (obs_frames[:, 1:] == next_frames[:, :-1]).reshape(self.n_envs, -1).all(axis=1)
         if not shifted.all():
@@ -419,6 +446,21 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
             sample_idx, stack_idx = _indices(frames, sample_idx, stack_idx)
             frames[sample_idx, stack_idx] = self.start_frames.gather(ids)
         return self._join(frames)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """``batch_size`` transitions drawn uniformly with replacement (so a batch may exceed the stored data).
+
+        :param batch_size: Number of transitions
+        :param env: The env's ``VecNormalize`` (or ``VecReturnScaling``), which scales the rewards
+        """
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        if self.size() == 0:
+            raise ValueError(
+                "Cannot sample from an empty FrameStackReplayBuffer: add transitions first (SB3 samples once "
+                "learning_starts steps are collected)."
+            )
+        return super().sample(batch_size, env=env)
 
     def reset(self) -> None:
         super().reset()

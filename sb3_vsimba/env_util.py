@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecCheckNan, VecEnv
 
 from sb3_vsimba.envs.registration import ACTION_REPEAT, suite_info
 from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
@@ -55,13 +55,14 @@ def make_vsimba_env(
     env_kwargs: Mapping[str, Any] | None = None,
     vec_env_kwargs: Mapping[str, Any] | None = None,
     monitor_dir: str | None = None,
+    check_nan: bool = False,
 ) -> VSimbaEnv:
     """The paper's pixel pipeline for a ``vsimba/...`` id, built with SB3's ``make_vec_env``.
 
     Per env: pixels, action repeat and the suite's time limit (the registered env), then SB3's
     ``Monitor``, which so records episode returns in the task's reward units summed over the
     action repeat, episode lengths in agent steps, and ``is_success`` for success-rated suites.
-    Then the VecEnv (``SubprocVecEnv`` renders in parallel worker processes),
+    Then the VecEnv (``SubprocVecEnv`` renders in parallel worker processes), optionally ``VecCheckNan``,
     :class:`~sb3_vsimba.vec_env.VecPaddedFrameStack` with the suite's reset padding, and
     :class:`~sb3_vsimba.vec_env.VecReturnScaling` outermost.
 
@@ -76,6 +77,9 @@ def make_vsimba_env(
     :param env_kwargs: passed to the env: ``image_size``, ``camera``, ``action_repeat``, ``shadows``
     :param vec_env_kwargs: passed to the VecEnv class, e.g. ``{"start_method": "spawn"}``
     :param monitor_dir: where ``Monitor`` writes its CSV files (none by default)
+    :param check_nan: add SB3's ``VecCheckNan`` right above the envs, which raises ``ValueError`` naming the first
+        NaN or infinite observation, reward or action, before it reaches the frame stack, the reward scaling's
+        statistics or the replay buffer (costs an ``isnan`` pass over each observation)
     :return: the VecEnv and the discount
     """
     suite = suite_info(env_id)
@@ -94,6 +98,8 @@ def make_vsimba_env(
         vec_env_kwargs=dict(vec_env_kwargs or {}),
         monitor_kwargs={"info_keywords": ("is_success",)} if suite.success_metric else None,
     )
+    if check_nan:
+        venv = VecCheckNan(venv, raise_exception=True)
     if frame_stack > 1:
         venv = VecPaddedFrameStack(venv, frame_stack, padding=suite.frame_padding)
     if reward_scaling:

@@ -9,22 +9,29 @@ Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--ev
   overrides; other envs keep rl-zoo's own files);
 - a ``vsimba/...`` env is built by :func:`~sb3_vsimba.make_vsimba_env`, see :class:`VSimbaExperimentManager`;
 - evaluation uses :class:`~sb3_vsimba.callbacks.VSimbaEvalCallback` (success at any step, env-step x-axis, CSV);
-- ``-optimize`` samples the V-Simba search space of :mod:`sb3_vsimba.hyperparams_opt`.
+- ``-optimize`` samples the V-Simba search space of :mod:`sb3_vsimba.hyperparams_opt`;
+- crash-safe checkpoints (issue 7, :mod:`sb3_vsimba.checkpoints`) in ``<run>/checkpoints``, on by default for runs of
+  :data:`LONG_RUN_STEPS` agent steps or more: ``--checkpoint-freq N`` (agent steps; 0 turns them off),
+  ``--keep-checkpoints K`` (default 2); ``--resume RUN_DIR`` continues the run in ``RUN_DIR`` (a folder
+  ``<log-folder>/<algo>/<env>_<n>``) from its newest complete checkpoint, given the run's own command line.
 
 rl-zoo3 has no plugin hook for algorithms: :func:`register` extends its tables the way its documentation does
 for SBX (``rl_zoo3.ALGOS[name] = cls``), plus its Optuna sampler tables and the experiment manager that
 ``rl_zoo3.train.train`` instantiates.
 """
 
+import argparse
 import sys
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import rl_zoo3
 import rl_zoo3.train
 import yaml
+from rl_zoo3 import ALGOS
 from rl_zoo3.callbacks import SaveVecNormalizeCallback
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
@@ -35,6 +42,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_vsimba.callbacks import VSimbaEvalCallback
+from sb3_vsimba.checkpoints import Checkpoint, ResumableCheckpointCallback, latest_checkpoint, load_checkpoint
 from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
 from sb3_vsimba.hyperparams_opt import convert_vsimba_sac_params, sample_vsimba_sac_params
@@ -55,6 +63,12 @@ DEMO_TASKS: tuple[str, ...] = tuple(
 
 #: Added to ``--seed`` for evaluation envs, so that they do not replay the training envs' initial states.
 EVAL_SEED_OFFSET = 1000
+
+#: Runs of at least this many agent steps write checkpoints unless ``--checkpoint-freq 0`` (a paper run: 500k).
+LONG_RUN_STEPS = 100_000
+
+#: Agent steps between checkpoints by default (about half an hour of a paper run on a GPU).
+DEFAULT_CHECKPOINT_FREQ = 50_000
 
 #: Arguments put before the user's, which therefore override them (argparse keeps an option's last value).
 DEFAULT_ARGS: tuple[str, ...] = ("--algo", ALGO, "--eval-episodes", "10")
@@ -110,7 +124,21 @@ class VSimbaExperimentManager(ExperimentManager):
     frozen ``VecReturnScaling`` whose statistics SB3 copies from the training env before each evaluation.
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        checkpoint_freq: int | None = None,
+        keep_checkpoints: int = 2,
+        resume: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        """rl-zoo3's arguments, plus:
+
+        :param checkpoint_freq: agent steps between crash-safe checkpoints; ``None``: :data:`DEFAULT_CHECKPOINT_FREQ`
+            for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
+        :param keep_checkpoints: checkpoints kept
+        :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
+        """
         super().__init__(*args, **kwargs)
         if kwargs.get("config") is None:
             config = default_config(self.algo, self.env_name.gym_id)
@@ -118,6 +146,20 @@ class VSimbaExperimentManager(ExperimentManager):
                 self.config = config
         self.reward_scaling = False
         self.gamma: float | None = None
+        self.checkpoint_freq = checkpoint_freq
+        self.keep_checkpoints = keep_checkpoints
+        self._resume_from: Checkpoint | None = None
+        self._resume_state: dict[str, Any] | None = None
+        if resume is not None:
+            if self.continue_training:
+                raise ValueError("Pass either --resume RUN_DIR (a checkpointed run) or -i MODEL.zip, not both")
+            checkpoint = latest_checkpoint(Path(resume) / "checkpoints")
+            self.save_path = str(resume)
+            self.params_path = f"{self.save_path}/{self.env_name}"
+            # rl-zoo's "continue training" path builds the envs and calls _load_pretrained_agent.
+            self.trained_agent = str(checkpoint.path / "model.zip")
+            self.continue_training = True
+            self._resume_from = checkpoint
 
     @property
     def is_vsimba_env(self) -> bool:
@@ -181,13 +223,19 @@ class VSimbaExperimentManager(ExperimentManager):
             reward_scaling=False,
             env_kwargs=self.eval_env_kwargs if eval_env else self.env_kwargs,
             vec_env_kwargs=self.vec_env_kwargs,
-            monitor_dir=None if eval_env or no_log else self.save_path,
+            monitor_dir=None if eval_env or no_log else self._monitor_dir(),
         )
         if self.vec_env_wrapper is not None:
             venv = self.vec_env_wrapper(venv)
         if self.reward_scaling:
             venv = self._return_scaling(venv, eval_env)
         return venv
+
+    def _monitor_dir(self) -> str:
+        """The run folder; for a resumed run a sub-folder of it, so that ``Monitor`` keeps the earlier CSV files."""
+        if self._resume_from is None:
+            return self.save_path
+        return str(Path(self.save_path) / f"monitor_resumed_at_{self._resume_from.num_timesteps}")
 
     def _return_scaling(self, venv: VecEnv, eval_env: bool) -> VecReturnScaling:
         """``VecReturnScaling`` over ``venv``: the statistics of the agent given with ``-i``, else fresh ones."""
@@ -239,6 +287,45 @@ class VSimbaExperimentManager(ExperimentManager):
                     verbose=min(self.verbose, 1),
                 )
             )
+        freq = self.checkpoint_freq
+        if freq is None:
+            freq = DEFAULT_CHECKPOINT_FREQ if self.n_timesteps >= LONG_RUN_STEPS else 0
+        if freq > 0 and not self.optimize_hyperparameters:
+            self.callbacks.append(
+                ResumableCheckpointCallback(
+                    freq, Path(self.save_path) / "checkpoints", keep_last=self.keep_checkpoints, verbose=self.verbose
+                )
+            )
+
+    def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
+        """rl-zoo's ``-i`` path, or for ``--resume`` the checkpoint's model with everything else of the run."""
+        if self._resume_from is None:
+            return super()._load_pretrained_agent(hyperparams, env)
+        print(f"Resuming from {self._resume_from.path}")
+        model, self._resume_state = load_checkpoint(
+            self._resume_from.path, env, callback=self.callbacks, device=self.device, algorithm=ALGOS[self.algo]
+        )
+        return model
+
+    def learn(self, model: BaseAlgorithm) -> None:
+        """rl-zoo3's ``learn``; a resumed run continues its x-axis (``reset_num_timesteps=False``) to ``-n`` steps."""
+        if self._resume_state is None:
+            super().learn(model)
+            return
+        kwargs = dict(self._resume_state["learn_arguments"])
+        if self.log_interval != -1:
+            kwargs["log_interval"] = None if self.log_interval < -1 else self.log_interval
+        try:
+            if self.n_timesteps > model.num_timesteps:
+                remaining = self.n_timesteps - model.num_timesteps
+                model.learn(remaining, callback=self.callbacks, reset_num_timesteps=False, **kwargs)
+        except KeyboardInterrupt:
+            pass  # as rl-zoo: the model is saved
+        finally:
+            if self.callbacks:
+                self.callbacks[0].on_training_end()
+            assert model.env is not None
+            model.env.close()
 
     def save_trained_model(self, model: BaseAlgorithm) -> None:
         super().save_trained_model(model)
@@ -266,14 +353,22 @@ def train(argv: Sequence[str] | None = None) -> None:
         ``["--env", "vsimba/dmc-cheetah-run-v0", "--seed", "0"]``
     """
     register()
-    user_args = list(sys.argv[1:] if argv is None else argv)
+    ours = argparse.ArgumentParser(add_help=False)
+    ours.add_argument("--checkpoint-freq", type=int, help="agent steps between checkpoints (0: none)")
+    ours.add_argument("--keep-checkpoints", type=int, default=2, help="checkpoints kept")
+    ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
+    options, user_args = ours.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    if "-h" in user_args or "--help" in user_args:
+        ours.print_help()
     saved_argv = sys.argv
-    # rl_zoo3.train.train() parses sys.argv itself.
+    # rl_zoo3.train.train() parses sys.argv itself, and instantiates rl_zoo3.train.ExperimentManager.
     sys.argv = [saved_argv[0] if saved_argv else "sb3-vsimba", *DEFAULT_ARGS, *user_args]
+    rl_zoo3.train.ExperimentManager = partial(VSimbaExperimentManager, **vars(options))
     try:
         rl_zoo3.train.train()
     finally:
         sys.argv = saved_argv
+        rl_zoo3.train.ExperimentManager = VSimbaExperimentManager
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from __future__ import annotations
 import copy
 import importlib
 import json
+import math
 import os
 import pickle
 import random
@@ -59,6 +60,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.callbacks import (
@@ -171,6 +173,13 @@ def _torch_variables(model: BaseAlgorithm) -> dict[str, th.Tensor]:
     return variables
 
 
+def _space_bytes(space: spaces.Space) -> int:
+    """Bytes of one observation of ``space``."""
+    if isinstance(space, spaces.Dict):
+        return sum(_space_bytes(subspace) for subspace in space.spaces.values())
+    return math.prod(space.shape or ()) * np.dtype(space.dtype).itemsize
+
+
 def checkpoint_size(model: BaseAlgorithm) -> CheckpointSize:
     """Upper estimate of the size of one checkpoint of ``model`` (see :class:`CheckpointSize`).
 
@@ -188,7 +197,7 @@ def checkpoint_size(model: BaseAlgorithm) -> CheckpointSize:
         model_bytes += saved
     model_bytes += sum(_nbytes(tensor) for tensor in _torch_variables(model).values())
     # Pickled attributes: the last observations (twice with VecNormalize), episode-info deques, spaces, schedules.
-    model_bytes += 3 * _nbytes(model.observation_space.sample()) * model.n_envs + 2**20
+    model_bytes += 3 * _space_bytes(model.observation_space) * model.n_envs + 2**20
     buffer_bytes = 0 if replay_buffer is None else int(_nbytes(replay_buffer) * 1.01) + 2**16
     return CheckpointSize(replay_buffer=buffer_bytes, model=model_bytes)
 

@@ -130,9 +130,13 @@ def test_frame_stack_matches_the_reference_through_resets(schedules, n_stack, pa
 def test_frame_stack_refuses_what_it_would_stack_wrongly():
     with pytest.raises(ValueError, match="n_stack must be a positive int"):
         VecPaddedFrameStack(scheduled_venv([[(3, False)]]), 0)
-    channel_last = DummyVecEnv([lambda: gym.wrappers.TransformObservation(
-        ScheduledFrames(0, [(3, False)], [1.0]), lambda o: o.transpose(1, 2, 0),
-        spaces.Box(0, 255, (*FRAME[1:], FRAME[0]), np.uint8))])  # fmt: skip
+    channel_last_space = spaces.Box(0, 255, (*FRAME[1:], FRAME[0]), np.uint8)
+
+    def channel_last_env() -> gym.Env:
+        env = ScheduledFrames(0, [(3, False)], [1.0])
+        return gym.wrappers.TransformObservation(env, lambda o: o.transpose(1, 2, 0), channel_last_space)
+
+    channel_last = DummyVecEnv([channel_last_env])
     with pytest.raises(ValueError, match="channel-last: wrap the VecEnv in SB3's VecTransposeImage"):
         VecPaddedFrameStack(channel_last, 3)
 
@@ -250,14 +254,13 @@ def corruptions(transition: tuple, rng: np.random.Generator) -> list[tuple[str, 
         ("obs shape", (obs[:, :-1], next_obs, action, reward, done, infos)),
         ("obs dtype", (obs + rng.random(obs.shape) * 0.5, next_obs, action, reward, done, infos)),
         ("next_obs dtype", (obs, next_obs.astype(np.int64) + 300, action, reward, done, infos)),
-        ("not shifted", (obs, np.roll(next_obs, 1, axis=0) if n_envs > 1 else 255 - next_obs, action, reward, done,
-                         infos)),
+        ("not shifted", (obs, np.roll(next_obs, 1, axis=0) if n_envs > 1 else 255 - next_obs, *transition[2:])),
         ("action shape", (obs, next_obs, action[:, :1], reward, done, infos)),
         ("reward shape", (obs, next_obs, action, reward[:, None], done, infos)),
         ("reward overflows float32", (obs, next_obs, action, np.full(n_envs, 1e39), done, infos)),
         ("done shape", (obs, next_obs, action, reward, np.append(done, True), infos)),
         ("infos length", (obs, next_obs, action, reward, done, [*infos, {}])),
-    ]  # fmt: skip
+    ]
 
 
 @BOUNDED

@@ -253,15 +253,22 @@ def test_resumed_run_is_bitwise_the_uninterrupted_run(tmp_path, n_envs, episode_
 
 
 def test_cut_episodes_are_stored_as_truncated_and_full_episodes_are_kept(tmp_path):
-    # Two envs with episodes of independent lengths, checkpoint at once: episodes in flight are cut.
-    model, _ = train_run(tmp_path, 60, n_envs=2, episode_end_wait=0)
-    step = find_checkpoints(tmp_path / "checkpoints")[0].num_timesteps
-    buffer = load_from_pkl(find_checkpoints(tmp_path / "checkpoints")[0].path / ckpt.REPLAY_BUFFER_FILE)
-    last = buffer.pos - 1
-    assert step == SAVE_FREQ and buffer.pos == SAVE_FREQ // 2
-    np.testing.assert_array_equal(buffer.dones[last], 1.0)  # every env's episode ends there ...
-    live = model.replay_buffer  # ... and with the SB3 semantics of a truncation where it was cut
-    assert (buffer.timeouts[last] == 1.0).any() and np.array_equal(live.timeouts[last], buffer.timeouts[last])
+    # Two envs with episodes of independent lengths, checkpoint at once (step 50): episodes in flight are cut.
+    train_run(tmp_path, 60, n_envs=2, episode_end_wait=0)
+    (checkpoint,) = find_checkpoints(tmp_path / "checkpoints")
+    buffer = load_from_pkl(checkpoint.path / ckpt.REPLAY_BUFFER_FILE)
+    # The same run without checkpoints, up to there: what the envs themselves said at step 50.
+    uncut = make_model(make_env(2)).learn(SAVE_FREQ).replay_buffer
+    last = SAVE_FREQ // 2 - 1
+    assert checkpoint.num_timesteps == SAVE_FREQ and buffer.pos == last + 1
+    stored = (np.arange(last + 1)[:, None], np.array([[0, 1]]))  # (slot, env) pairs, as FrameStackView indexes
+    for name in ("observations", "next_observations", "actions", "rewards"):
+        assert_same(getattr(buffer, name)[stored], getattr(uncut, name)[stored], name)
+    in_flight = uncut.dones[last] == 0
+    assert in_flight.any(), "the schedule must leave an episode in flight at the checkpoint"
+    np.testing.assert_array_equal(buffer.dones[last], 1.0)
+    np.testing.assert_array_equal(buffer.timeouts[last], np.where(in_flight, 1.0, uncut.timeouts[last]))
+    np.testing.assert_array_equal(buffer.dones[:last], uncut.dones[:last])
 
     # One env: the checkpoint waits for the episode end, so no transition is marked differently from the env's.
     single, _ = train_run(tmp_path / "single", 80)

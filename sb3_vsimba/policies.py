@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import inspect
+import math
 from typing import Any
 
 import torch as th
@@ -40,7 +41,25 @@ LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 CRITIC_TYPES = ("categorical", "mse")
 
 
-class VSimbaActor(BasePolicy):
+class UnscaledPixels:
+    """Mixin for SB3 models: uint8 image batches go to features extractors that scale them themselves
+    (``scales_uint8_images``, as :class:`~sb3_vsimba.torch_layers.VSimbaEncoder`) without SB3's ``float() / 255``,
+    two passes over the largest tensors of an update (issue 6); anything else gets SB3's preprocessing."""
+
+    normalize_images: bool
+
+    def extract_features(self, obs: PyTorchObs, features_extractor: BaseFeaturesExtractor) -> th.Tensor:
+        if (
+            self.normalize_images
+            and getattr(features_extractor, "scales_uint8_images", False)
+            and isinstance(obs, th.Tensor)
+            and obs.dtype == th.uint8
+        ):
+            return features_extractor(obs)
+        return super().extract_features(obs, features_extractor)  # type: ignore[misc]
+
+
+class VSimbaActor(UnscaledPixels, BasePolicy):
     """The V-Simba actor: ``ResidualMLP(features_dim, 128, 1 block)`` and a tanh-squashed Gaussian whose
     log-std is squashed into ``[-10, 2]`` (spec, "Predictor heads"). Deterministic actions are ``tanh(mean)``.
 
@@ -113,9 +132,17 @@ class VSimbaActor(BasePolicy):
         return self.mu(latent), log_std
 
     def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Sample squashed actions and their log-probabilities (tanh-corrected) from encoder features."""
+        """Sample squashed actions and their log-probabilities (tanh-corrected) from encoder features.
+
+        The numbers of SB3's ``SquashedDiagGaussianDistribution.log_prob_from_params`` (same noise draw, same
+        ``1e-6`` in the tanh correction), written out: ``torch.distributions.Normal`` checks its arguments, one
+        host synchronisation each on a GPU, twice per update.
+        """
         mean, log_std = self.dist_params(features.detach())
-        return self.action_dist.log_prob_from_params(mean, log_std)
+        noise = th.empty_like(mean).normal_()
+        actions = th.tanh(mean + noise * log_std.exp())
+        log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
+        return actions, log_prob - th.log(1 - actions.square() + self.action_dist.epsilon).sum(-1)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         return self.extract_features(obs, self.features_extractor).detach()
@@ -238,7 +265,7 @@ class VSimbaQNetworks(nn.Module):
         return expected_value(outputs, self.support) if self.categorical else outputs.squeeze(-1)
 
 
-class VSimbaCritic(BaseModel):
+class VSimbaCritic(UnscaledPixels, BaseModel):
     """The critic: the shared encoder followed by :class:`VSimbaQNetworks`. Called on ``(obs, actions)`` it
     returns one ``(B, 1)`` expected Q-value per head, like SB3's ``ContinuousCritic``.
 
@@ -271,6 +298,20 @@ class VSimbaCritic(BaseModel):
 
     def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         return self(obs, actions)[0]
+
+
+def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer]) -> dict[str, Any]:
+    """The paper's optimiser settings (spec, "Optimiser": weight decay 1e-2, betas (0.9, 0.999), eps 1e-8), plus
+    ``fused=True`` where ``optimizer_class`` offers it (AdamW does, on CPU and GPU): one kernel per step instead of
+    a loop over parameters, about 3x faster on this package's CPU benchmark and far fewer GPU kernel launches,
+    with the same numbers up to float rounding (``tests/test_fast_path.py``).
+
+    :param optimizer_class: the optimiser the policy builds
+    """
+    kwargs: dict[str, Any] = dict(weight_decay=1e-2, betas=(0.9, 0.999), eps=1e-8)
+    if "fused" in inspect.signature(optimizer_class).parameters:
+        kwargs["fused"] = True
+    return kwargs
 
 
 #: Keyword arguments of the policy that also configure the features extractor when it accepts them.
@@ -309,7 +350,8 @@ class VSimbaPolicy(BasePolicy):
     :param features_extractor_kwargs: its keyword arguments
     :param normalize_images: divide uint8 images by 255; set False for images that are already scaled floats
     :param optimizer_class: optimiser of actor, critic + encoder and temperature (AdamW)
-    :param optimizer_kwargs: its keyword arguments (weight decay 1e-2 and eps 1e-8 by default)
+    :param optimizer_kwargs: its keyword arguments (:func:`default_optimizer_kwargs`: weight decay 1e-2, eps 1e-8
+        and the fused implementation by default)
     :param use_sde: not supported (V-Simba explores with the squashed Gaussian)
     """
 
@@ -348,7 +390,7 @@ class VSimbaPolicy(BasePolicy):
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"VSimbaPolicy needs a continuous Box action space, got {action_space}.")
         if optimizer_kwargs is None:
-            optimizer_kwargs = dict(weight_decay=1e-2, betas=(0.9, 0.999), eps=1e-8)
+            optimizer_kwargs = default_optimizer_kwargs(optimizer_class)
         self.ablations = dict(
             use_layer_norm=use_layer_norm,
             input_normalization=input_normalization,

@@ -6,6 +6,17 @@ LayerNorm over the channel axis is then a plain ``layer_norm`` over the last dim
 (no copy), and the block's two pointwise convolutions are two matrix products on that same view. Written
 the textbook way (NCHW, ``permute`` + ``contiguous`` around every LayerNorm) the encoder spends most of its
 time copying feature maps.
+
+The input end, where the maps are largest (``(B, 9, 84, 84)``), computes the same function with fewer passes
+over them (issue 6; ``tests/test_fast_path.py`` checks it against the textbook encoder):
+
+- a LayerNorm ignores a constant shift and turns a scale into its epsilon, so
+  ``LN(x / 255 - 0.5; eps) = LN(x; 255^2 eps)``: uint8 pixels are normalised as they are, without the
+  ``/ 255`` and ``- 0.5`` passes (policies hand them over unscaled, see ``scales_uint8_images``);
+- the input LayerNorm's per-channel scale and bias are folded into the stem convolution (a convolution is
+  linear in its input): ``conv(w * xhat + b) = conv_{W * w}(xhat) + conv_W(b)``, the second term a
+  constant map except on the edges that read the zero padding. ``xhat`` then needs no gradient, which saves
+  the stem convolution's input gradient and the LayerNorm backward.
 """
 
 from __future__ import annotations
@@ -18,6 +29,7 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
+from torch.nn import functional as F
 
 #: The constant appended before L2 normalisation (SimbaV2's "shift"); spec, "Predictor heads".
 SHIFT_CONSTANT = 3.0
@@ -111,6 +123,51 @@ def encoder_output_size(size: int, num_blocks: int) -> int:
     return size
 
 
+class AddOnEdges(th.autograd.Function):
+    """``maps + edges`` in place, for a ``(1, C, H, W)`` ``edges`` that is zero except on the given edge rows and
+    columns of the ``(B, C, H, W)`` ``maps``.
+
+    Written by hand because autograd treats in-place additions to slices as copies of the whole gradient
+    (``CopySlices``), and an out-of-place addition of the full map costs a pass over ``maps`` and a batch
+    reduction of its gradient; here the gradient of ``maps`` passes through and that of ``edges`` is summed over
+    the edge rows and columns only. The slices are taken on NHWC views, contiguous for ``channels_last`` maps.
+    """
+
+    @staticmethod
+    def forward(ctx, maps: th.Tensor, edges: th.Tensor, rows: list[slice], cols: list[slice]) -> th.Tensor:
+        ctx.rows, ctx.cols = rows, cols
+        ctx.mark_dirty(maps)
+        maps_hwc, edges_hwc = maps.permute(0, 2, 3, 1), edges.permute(0, 2, 3, 1)
+        for index in AddOnEdges._regions(maps.shape[2], rows, cols):
+            maps_hwc[index] += edges_hwc[index]
+        return maps
+
+    @staticmethod
+    def backward(ctx, grad: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, None, None]:
+        grad_edges = None
+        if ctx.needs_input_grad[1]:
+            grad_edges = grad.new_zeros((1, *grad.shape[1:]))
+            grad_hwc, grad_edges_hwc = grad.permute(0, 2, 3, 1), grad_edges.permute(0, 2, 3, 1)
+            for index in AddOnEdges._regions(grad.shape[2], ctx.rows, ctx.cols):
+                grad_edges_hwc[index] = grad_hwc[index].sum(0, keepdim=True)
+        return grad, grad_edges, None, None
+
+    @staticmethod
+    def _regions(height: int, rows: list[slice], cols: list[slice]) -> list[tuple[slice, ...]]:
+        """Disjoint ``(N, H, W, C)`` index regions: the edge rows, then the edge columns between them."""
+        inner_rows = slice(1, height - (len(rows) - 1))
+        return [(slice(None), r) for r in rows] + [(slice(None), inner_rows, c) for c in cols]
+
+
+def padded_edges(size: int, out_size: int) -> list[slice]:
+    """The output rows (or columns) of a 3x3, stride-2, padding-1 convolution over ``size`` input rows that read
+    the zero padding: the first, and the last when ``size`` is odd."""
+    edges = [slice(0, 1)]
+    if 2 * (out_size - 1) + 1 >= size:
+        edges.append(slice(out_size - 1, out_size))
+    return edges
+
+
 class VSimbaEncoder(BaseFeaturesExtractor):
     """The V-Simba image encoder (paper, section 4.3 and Figure 3; spec, "Encoder").
 
@@ -124,6 +181,8 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     environments for the policy (``VecTransposeImage``), so both layouts work from ``learn()`` and ``predict()``.
     The ``/ 255`` scaling is SB3's (``normalize_images=True``); already-normalised float images are accepted
     only when the policy is told so (``normalize_images=False``), and then the ``- 0.5`` shift is skipped.
+    The encoder also takes the uint8 pixels themselves (``scales_uint8_images``: V-Simba's policies pass them
+    unscaled) and then computes the same function without the scaling passes (see the module docstring).
 
     :param observation_space: a channel-first image ``Box`` (uint8 in [0, 255] unless ``normalized_image``)
     :param hidden_channels: channels of the stem and blocks (32, paper Table 3)
@@ -173,13 +232,64 @@ class VSimbaEncoder(BaseFeaturesExtractor):
             )
         )
         self.apply(orthogonal_init)
+        # Elements per sample of the largest map: the input, the stem's output or the first block's expansion.
+        stem_h, stem_w = (height + 1) // 2, (width + 1) // 2
+        expanded = expansion * hidden_channels * (stem_h // 2) * (stem_w // 2) if num_blocks else 0
+        self._largest_map = max(n_channels * height * width, hidden_channels * stem_h * stem_w, expanded)
+
+    #: uint8 images may be passed unscaled: the encoder maps them to ``x / 255`` itself (see the module docstring).
+    scales_uint8_images = True
+    #: On the CPU a batch goes through the encoder in chunks whose largest feature map takes at most this many
+    #: bytes (0: whole batches). glibc hands freed blocks above 32 MB back to the OS, so batch-sized maps (65 MB at
+    #: batch 256) would be page-faulted in afresh at every call, about a quarter of an update's time; chunk-sized
+    #: ones are recycled (benchmarks/README_speed.md). The samples are independent: the result is the same.
+    cpu_chunk_bytes = 8 * 2**20
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        x = observations.contiguous(memory_format=th.channels_last) - self.offset
-        x = self.stem_pool(self.stem_norm(self.stem(self.input_norm(x))))
-        x = self.blocks(x)
+        """Features ``(B, features_dim)`` of images scaled to [0, 1] (SB3's preprocessing) or of uint8 pixels."""
+        chunk = self._chunk_size(observations)
+        if chunk < observations.shape[0]:
+            return th.cat([self._features(part) for part in observations.split(chunk)])
+        return self._features(observations)
+
+    def _chunk_size(self, observations: th.Tensor) -> int:
+        # torch.compile plans its own memory: chunks would only multiply its graphs.
+        if observations.device.type != "cpu" or self.cpu_chunk_bytes <= 0 or th.compiler.is_compiling():
+            return observations.shape[0]
+        return max(1, self.cpu_chunk_bytes // (self._largest_map * self.stem.weight.element_size()))
+
+    def _features(self, observations: th.Tensor) -> th.Tensor:
+        raw = observations.dtype == th.uint8
+        x = observations.to(self.stem.weight.dtype if raw else observations.dtype, memory_format=th.channels_last)
+        if isinstance(self.input_norm, ChannelLayerNorm):
+            x = self._normalized_stem(x, scale=255.0 if raw else 1.0)
+        else:
+            x = self.stem(x / 255.0 - self.offset if raw else x - self.offset)
+        x = self.blocks(self.stem_pool(self.stem_norm(x)))
         # Flatten in (C, H, W) order, as a channel-first implementation would.
         return x.flatten(1)
+
+    def _normalized_stem(self, x: th.Tensor, scale: float) -> th.Tensor:
+        """``stem(input_norm(x / scale - offset))`` computed with the input LayerNorm's affine folded into the stem
+        convolution (module docstring); ``x`` is ``channels_last``."""
+        norm = self.input_norm.norm
+        # Shift-invariant, and the scale moves into epsilon: LN(x / s - o; eps) = LN(x; s^2 eps).
+        x_hat = F.layer_norm(x.permute(0, 2, 3, 1), norm.normalized_shape, eps=norm.eps * scale**2).permute(0, 3, 1, 2)
+        stem = self.stem
+        if norm.weight is None:
+            return stem(x_hat)
+        weight = stem.weight * norm.weight.view(1, -1, 1, 1)
+        # conv_W of the constant bias image: one value per output channel inside (it joins the stem's bias), other
+        # values on the edges that read the zero padding.
+        bias_image = norm.bias.view(1, -1, 1, 1).expand(1, -1, *x.shape[2:])
+        bias_map = F.conv2d(bias_image, stem.weight, None, stem.stride, stem.padding)
+        inside = bias_map[:, :, 1, 1]
+        out = F.conv2d(x_hat, weight, stem.bias + inside[0], stem.stride, stem.padding)
+        edges = bias_map - inside[:, :, None, None]
+        if th.compiler.is_compiling():
+            return out + edges  # fused into the convolution's epilogue by the compiler
+        rows, cols = padded_edges(x.shape[2], out.shape[2]), padded_edges(x.shape[3], out.shape[3])
+        return AddOnEdges.apply(out, edges, rows, cols)
 
 
 def check_image_space(observation_space: spaces.Space, normalized_image: bool = False) -> None:

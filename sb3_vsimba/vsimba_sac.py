@@ -75,6 +75,9 @@ class VSimbaSAC(SAC):
     :param target_update_interval: gradient steps between target updates (1)
     :param target_entropy: ``"auto"`` for ``-|A| / 2``, or a float
     :param image_pad: random-shift range in pixels (4; 0 disables augmentation)
+    :param compile: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so parameter names
+        and saved models are unchanged); worth it on GPUs (benchmarks/README_speed.md). Where ``torch.compile``
+        cannot run (no compiler toolchain, unsupported platform) a warning says so and the networks stay eager.
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches)
@@ -115,6 +118,7 @@ class VSimbaSAC(SAC):
         target_update_interval: int = 1,
         target_entropy: str | float = "auto",
         image_pad: int = 4,
+        compile: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -124,6 +128,7 @@ class VSimbaSAC(SAC):
         _init_setup_model: bool = True,
     ):
         self.image_pad = image_pad
+        self.compile = compile
         super().__init__(
             policy,
             env,
@@ -183,6 +188,24 @@ class VSimbaSAC(SAC):
             self.ent_coef_optimizer = self.policy.optimizer_class(
                 [self.log_ent_coef], lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
             )  # type: ignore[call-arg]
+        if self.compile:
+            self._compile_networks()
+
+    def _compile_networks(self) -> None:
+        """``torch.compile`` the encoder, the actor's trunk and the critic heads (online and target) in place, after
+        checking on a tiny function that ``torch.compile`` works on this device; otherwise warn and stay eager."""
+        try:
+            probe = th.compile(lambda x: th.relu(x) * 2.0)
+            probe(th.ones(8, device=self.device))
+        except Exception as error:  # torch.compile fails in many ways where it is unsupported
+            warnings.warn(
+                f"VSimbaSAC(compile=True): torch.compile does not work on {self.device} here "
+                f"({type(error).__name__}: {(str(error).splitlines() or [''])[0]}); the networks stay eager.",
+                stacklevel=3,
+            )
+            return
+        for module in (self.critic.features_extractor, self.actor.trunk, self.critic.q_networks, self.critic_target):
+            module.compile()
 
     def _frame_stack_size(self) -> int | None:
         """Frames per observation when the env stacks image frames with SB3's ``VecFrameStack`` (or a subclass),
@@ -271,22 +294,15 @@ class VSimbaSAC(SAC):
         if self.ent_coef_optimizer is not None:
             logs["ent_coef_loss"] = []
 
-        try:
-            self._train_steps(gradient_steps, batch_size, logs)
-        except ValueError as error:
-            # torch.distributions rejects NaN means/stds: the first place a non-finite actor shows.
-            if "invalid values" not in str(error):
-                raise
-            self._raise_non_finite(f"the actor's action distribution ({error.args[0].splitlines()[0]})")
-
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        # One host synchronisation per train() call, for all logged scalars together.
+        self._train_steps(gradient_steps, batch_size, logs)
+        # One host synchronisation per train() call, for all logged scalars together (and the finiteness check).
         means = th.stack([th.stack(v).float().mean() for v in logs.values()]).cpu().tolist()
-        for key, value in zip(logs, means, strict=True):
-            self.logger.record(f"train/{key}", value)
         if not np.all(np.isfinite(means)):
             self._raise_non_finite(", ".join(k for k, v in zip(logs, means, strict=True) if not np.isfinite(v)))
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, value in zip(logs, means, strict=True):
+            self.logger.record(f"train/{key}", value)
 
     def _raise_non_finite(self, what: str) -> None:
         """Stop training on a non-finite value, naming it and the parameter groups that went non-finite."""

@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> None:
     returns, lengths = evaluate_policy(
         model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True, return_episode_rewards=True
     )
-    print(f"evaluation over {args.eval_episodes} episodes: return {np.mean(returns):.1f} +/- {np.std(returns):.1f}")
+    print(
+        f"evaluation over {args.eval_episodes} episodes of {np.mean(lengths):.0f} agent steps: "
+        f"return {np.mean(returns):.1f} +/- {np.std(returns):.1f}"
+    )
     path = Path(args.out) / "vsimba_sac"
     model.save(path)
     print(f"saved {path}.zip; reload with VSimbaSAC.load({str(path)!r})")

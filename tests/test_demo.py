@@ -1,0 +1,24 @@
+from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.demo import main
+
+
+def test_demo_trains_evaluates_and_saves(tmp_path, capsys):
+    main(
+        [
+            "--steps",
+            "60",
+            "--learning-starts",
+            "40",
+            "--batch-size",
+            "4",
+            "--eval-episodes",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert "(9, 84, 84) uint8" in out and "evaluation over 1 episodes of 500 agent steps" in out
+    model = VSimbaSAC.load(tmp_path / "vsimba_sac.zip")
+    assert model.num_timesteps == 60
+    assert any((tmp_path / "tb").iterdir())

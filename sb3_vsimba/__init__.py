@@ -6,6 +6,7 @@ Importing the package registers the ``vsimba/...`` environment ids (see ``sb3_vs
 from sb3_vsimba import envs
 from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.callbacks import VSimbaEvalCallback
+from sb3_vsimba.checkpoints import ResumableCheckpointCallback, load_checkpoint, resume
 from sb3_vsimba.env_util import VSimbaEnv, heuristic_discount, make_vsimba_env
 from sb3_vsimba.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, VSimbaPolicy
 from sb3_vsimba.torch_layers import SimbaStateExtractor, VSimbaCombinedExtractor, VSimbaEncoder
@@ -18,6 +19,7 @@ __all__ = [
     "FrameStackReplayBuffer",
     "MlpPolicy",
     "MultiInputPolicy",
+    "ResumableCheckpointCallback",
     "SimbaStateExtractor",
     "VSimbaCombinedExtractor",
     "VSimbaEncoder",
@@ -31,5 +33,7 @@ __all__ = [
     "__version__",
     "envs",
     "heuristic_discount",
+    "load_checkpoint",
     "make_vsimba_env",
+    "resume",
 ]

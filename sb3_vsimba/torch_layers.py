@@ -241,9 +241,10 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     scales_uint8_images = True
     #: On the CPU a batch goes through the encoder in chunks whose largest feature map takes at most this many
     #: bytes (0: whole batches). glibc hands freed blocks above 32 MB back to the OS, so batch-sized maps (65 MB at
-    #: batch 256) would be page-faulted in afresh at every call, about a quarter of an update's time; chunk-sized
-    #: ones are recycled (benchmarks/README_speed.md). The samples are independent: the result is the same.
-    cpu_chunk_bytes = 8 * 2**20
+    #: batch 256) would be page-faulted in afresh at every call (1.24 s instead of 1.02 s of CPU per update in
+    #: benchmarks/README_speed.md); chunk-sized ones are recycled. Where the allocator keeps freed memory anyway
+    #: (``MALLOC_MMAP_MAX_=0``), chunks cost about 3%: set 0 there. The samples are independent: same result.
+    cpu_chunk_bytes = 16 * 2**20
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         """Features ``(B, features_dim)`` of images scaled to [0, 1] (SB3's preprocessing) or of uint8 pixels."""

@@ -1,0 +1,300 @@
+"""
+The time of one batch-256 gradient step of V-Simba beside DrQ-v2, SB3's SAC and a bare PyTorch loop (issue 6).
+
+Four updates on ``(9, 84, 84)`` uint8 frame stacks with 6-d actions, in one process:
+
+- (a) ``VSimbaSAC("CnnPolicy")``: ``model.train(1, 256)`` on a filled ``FrameStackReplayBuffer`` (sampling, random
+  shift, actor, temperature, critic + encoder, target update, logging: everything one step of ``learn()`` updates);
+- (b) ``VSimbaSAC(DrQv2Policy)``: the same, with DrQ-v2's networks (``sb3_vsimba.baselines.drqv2``);
+- (c) SB3's stock ``SAC("CnnPolicy")`` (NatureCNN actor and twin critics with their own encoders, a target
+  encoder, SB3's ``ReplayBuffer``, no augmentation);
+- (d) the V-Simba networks and losses of (a) as a bare PyTorch loop: no SB3 class, the batch drawn by
+  ``index_select`` from tensors in memory, the reference for the cost of the SB3 integration.
+
+The variants are timed in turn, ``--steps`` gradient steps each per repetition, ``--repeats`` times, so that load
+from other processes hits all of them alike; the table gives the median step time of each and the ratios of (a) to
+the others. On CUDA each step ends with a synchronisation (``train()`` has one for its logs; the bare loop and the
+timer add one), so the times are device times.
+
+    nice -n 5 python benchmarks/update_speed.py [--device cpu] [--threads 1] [--repeats 7] [--steps 2]
+        [--variants abcd] [--compile] [--storage-device cuda]
+    python benchmarks/update_speed.py --profile a     # torch.profiler table of (a), the top operators
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack
+from torch import nn
+
+from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.distributional import categorical_loss, categorical_td_target
+from sb3_vsimba.policies import LOG_STD_MAX, LOG_STD_MIN, VSimbaQNetworks, default_optimizer_kwargs
+from sb3_vsimba.torch_layers import ResidualMLP, VSimbaEncoder, orthogonal_init
+
+FRAME = (3, 84, 84)
+N_STACK = 3
+ACTION_DIM = 6
+BATCH_SIZE = 256
+NAMES = {
+    "a": "VSimbaSAC CnnPolicy",
+    "b": "VSimbaSAC DrQv2Policy",
+    "c": "SB3 SAC CnnPolicy",
+    "d": "V-Simba, bare PyTorch loop",
+}
+
+
+class RandomFrames(gym.Env):
+    """RGB frames drawn from a small bank of random images, random rewards, 500-step episodes (DMC's length)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, seed: int = 0, episode_length: int = 500):
+        self.observation_space = spaces.Box(0, 255, FRAME, np.uint8)
+        self.action_space = spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
+        self.bank = np.random.default_rng(seed).integers(0, 256, (32, *FRAME), dtype=np.uint8)
+        self.episode_length = episode_length
+        self._t = 0
+
+    def _frame(self) -> np.ndarray:
+        return self.bank[self.np_random.integers(len(self.bank))]
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._t = 0
+        return self._frame(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self._t += 1
+        return self._frame(), float(self.np_random.normal()), False, self._t >= self.episode_length, {}
+
+
+def frame_stack_env(seed: int) -> VecEnv:
+    return VecFrameStack(DummyVecEnv([lambda: RandomFrames(seed)]), N_STACK, channels_order="first")
+
+
+def sb3_update(
+    model_class: type[SAC], policy: str | type, fill: int, device: th.device, seed: int, **kwargs
+) -> tuple[SAC, Callable[[], None]]:
+    """A model whose replay buffer holds ``fill`` transitions, and its one-gradient-step update."""
+    model = model_class(
+        policy,
+        frame_stack_env(seed),
+        buffer_size=fill,
+        learning_starts=fill,
+        batch_size=BATCH_SIZE,
+        device=device,
+        seed=seed,
+        **kwargs,
+    )
+    model.learn(fill)  # uniformly random actions only: fills the buffer, sets up the logger, no update yet
+    return model, lambda: model.train(gradient_steps=1, batch_size=BATCH_SIZE)
+
+
+class BareVSimbaUpdate:
+    """
+    V-Simba's update (spec "Who trains what", "Losses", "Optimiser") as a plain PyTorch loop over the package's
+    network modules, with none of SB3's classes: the actor's squashed Gaussian is written out, the batch comes from
+    tensors already on the device.
+
+    :param device: where the networks and the data live
+    :param capacity: transitions held in memory
+    :param seed: seed of the data and the networks
+    """
+
+    def __init__(self, device: th.device, capacity: int, seed: int = 0):
+        gen = th.Generator().manual_seed(seed)
+        th.manual_seed(seed)
+        obs_space = spaces.Box(0, 255, (N_STACK * FRAME[0], *FRAME[1:]), np.uint8)
+        self.encoder = VSimbaEncoder(obs_space).to(device)
+        self.actor_trunk = ResidualMLP(self.encoder.features_dim, 128, 1)
+        self.mu, self.log_std = nn.Linear(128, ACTION_DIM), nn.Linear(128, ACTION_DIM)
+        self.actor = nn.ModuleList([self.actor_trunk, self.mu, self.log_std]).to(device)
+        self.actor.apply(orthogonal_init)
+        self.critic = VSimbaQNetworks(self.encoder.features_dim, ACTION_DIM).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = th.tensor(math.log(0.01), device=device, requires_grad=True)
+        self.target_entropy = -0.5 * ACTION_DIM
+        self.gamma, self.tau = 0.99, 5e-3
+        hp = dict(lr=1e-4, **default_optimizer_kwargs(th.optim.AdamW))
+        self.actor_optimizer = th.optim.AdamW(self.actor.parameters(), **hp)
+        self.critic_optimizer = th.optim.AdamW([*self.encoder.parameters(), *self.critic.parameters()], **hp)
+        self.alpha_optimizer = th.optim.AdamW([self.log_alpha], **hp)
+        shape = (capacity, *obs_space.shape)
+        self.obs = th.randint(0, 256, shape, dtype=th.uint8, generator=gen).to(device)
+        self.next_obs = th.randint(0, 256, shape, dtype=th.uint8, generator=gen).to(device)
+        self.actions = (th.rand(capacity, ACTION_DIM, generator=gen) * 2 - 1).to(device)
+        self.rewards = th.randn(capacity, 1, generator=gen).to(device)
+        self.discounts = (self.gamma ** th.randint(1, 4, (capacity, 1), generator=gen).float()).to(device)
+        self.dones = th.zeros(capacity, 1, device=device)
+        self.device = device
+
+    def sample_actions(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Tanh-squashed Gaussian actions and their log-probabilities."""
+        latent = self.actor_trunk(features)
+        mean = self.mu(latent)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (th.tanh(self.log_std(latent)) + 1.0)
+        std = log_std.exp()
+        noise = th.randn_like(mean)
+        actions = th.tanh(mean + std * noise)
+        log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return actions, log_prob - th.log(1 - actions.square() + 1e-6).sum(-1)
+
+    def __call__(self) -> None:
+        index = th.randint(0, self.obs.shape[0], (BATCH_SIZE,), device=self.device)
+        # uint8 straight into the encoder, as VSimbaSAC's policy passes it (it scales pixels itself).
+        obs = random_shift(self.obs.index_select(0, index))
+        next_obs = random_shift(self.next_obs.index_select(0, index))
+        actions, rewards = self.actions[index], self.rewards[index]
+        discounts, dones = self.discounts[index], self.dones[index]
+        features = self.encoder(obs)
+        with th.no_grad():
+            next_features = self.encoder(next_obs)
+
+        alpha = self.log_alpha.detach().exp()
+        actions_pi, log_prob = self.sample_actions(features.detach())
+        actor_loss = (alpha * log_prob - self.critic.q_values(features.detach(), actions_pi)[0]).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward(inputs=list(self.actor.parameters()))
+        self.actor_optimizer.step()
+
+        entropy = -log_prob.detach().mean()
+        alpha_loss = self.log_alpha.exp() * (entropy - self.target_entropy)
+        self.alpha_optimizer.zero_grad()
+        alpha_loss.backward()
+        self.alpha_optimizer.step()
+
+        alpha = self.log_alpha.detach().exp()
+        with th.no_grad():
+            next_actions, next_log_prob = self.sample_actions(next_features)
+            next_probs = th.softmax(self.critic_target(next_features, next_actions)[0], dim=-1)
+            target = categorical_td_target(
+                rewards, discounts, dones, next_probs, -alpha * next_log_prob[:, None], self.critic.support
+            )
+        critic_loss = categorical_loss(self.critic(features, actions)[0], target)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        with th.no_grad():
+            th._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
+        if self.device.type == "cuda":
+            # What train() does once per call to log its losses: one host synchronisation.
+            th.stack([actor_loss.detach(), critic_loss.detach(), alpha_loss.detach()]).cpu()
+
+
+def build(
+    variants: str, device: th.device, fill: int, seed: int, compile_a: bool, storage_device: str | None = None
+) -> dict[str, Callable[[], None]]:
+    from sb3_vsimba.baselines.drqv2 import DrQv2Policy
+
+    # FrameStackReplayBuffer's frames on the GPU: batches are gathered there, no host-to-device copy of pixels.
+    buffer = {"replay_buffer_kwargs": {"storage_device": storage_device}} if storage_device else {}
+    updates: dict[str, Callable[[], None]] = {}
+    for key in variants:
+        if key == "a":
+            _, updates[key] = sb3_update(VSimbaSAC, "CnnPolicy", fill, device, seed, compile=compile_a, **buffer)
+        elif key == "b":
+            _, updates[key] = sb3_update(VSimbaSAC, DrQv2Policy, fill, device, seed, **buffer)
+        elif key == "c":
+            _, updates[key] = sb3_update(SAC, "CnnPolicy", fill, device, seed)
+        elif key == "d":
+            updates[key] = BareVSimbaUpdate(device, fill, seed)
+        else:
+            raise ValueError(f"Unknown variant {key!r}: choose among {', '.join(NAMES)}")
+    return updates
+
+
+def timed(update: Callable[[], None], device: th.device) -> tuple[float, float]:
+    """Wall time and process CPU time (all threads, user + system) of one update."""
+    start, start_cpu = time.perf_counter(), time.process_time()
+    update()
+    if device.type == "cuda":
+        th.cuda.synchronize(device)
+    return time.perf_counter() - start, time.process_time() - start_cpu
+
+
+def profile(update: Callable[[], None], device: th.device, steps: int, rows: int) -> None:
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    for _ in range(2):
+        update()
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with torch_profile(activities=activities) as prof:
+        for _ in range(steps):
+            timed(update, device)
+    sort_by = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(prof.key_averages().table(sort_by=sort_by, row_limit=rows))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--repeats", type=int, default=7, help="rounds over all variants")
+    parser.add_argument("--steps", type=int, default=3, help="timed gradient steps per variant per round")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed gradient steps per variant first")
+    parser.add_argument("--fill", type=int, default=1000, help="transitions in each replay buffer")
+    parser.add_argument("--variants", default="abcd", help="which of a, b, c, d to run (e.g. 'ad')")
+    parser.add_argument("--compile", action="store_true", help="(a) with VSimbaSAC(..., compile=True)")
+    parser.add_argument("--storage-device", help="FrameStackReplayBuffer storage_device of (a) and (b), e.g. cuda")
+    parser.add_argument("--profile", metavar="VARIANT", help="print the torch.profiler table of one variant")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    device = th.device(args.device)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+
+    if args.profile:
+        update = build(args.profile, device, args.fill, args.seed, args.compile, args.storage_device)[args.profile]
+        profile(update, device, args.steps, rows=25)
+        return
+
+    updates = build(args.variants, device, args.fill, args.seed, args.compile, args.storage_device)
+    for update in updates.values():
+        for _ in range(args.warmup):
+            timed(update, device)
+    times: dict[str, list[tuple[float, float]]] = {key: [] for key in updates}
+    for _ in range(args.repeats):
+        for key, update in updates.items():
+            times[key] += [timed(update, device) for _ in range(args.steps)]
+    report(times, device, args)
+
+
+def report(times: dict[str, list[tuple[float, float]]], device: th.device, args: argparse.Namespace) -> None:
+    gpu = f" ({th.cuda.get_device_name(device)})" if device.type == "cuda" else ""
+    print(f"device {device}{gpu}, {th.get_num_threads()} threads, torch {th.__version__}, batch {BATCH_SIZE}, ", end="")
+    extras = (", (a) compiled" if args.compile else "") + (
+        f", frames stored on {args.storage_device}" if args.storage_device else ""
+    )
+    print(f"{args.repeats} rounds x {args.steps} steps per variant{extras}")
+    print("| variant | update | wall ms (median) | wall IQR | CPU ms (median) |\n|---|---|---|---|---|")
+    medians: dict[str, tuple[float, float]] = {}
+    for key, values in times.items():
+        wall, cpu = ([v[i] for v in values] for i in (0, 1))
+        medians[key] = statistics.median(wall), statistics.median(cpu)
+        q1, _, q3 = statistics.quantiles(wall, n=4)
+        print(
+            f"| ({key}) | {NAMES[key]} | {1e3 * medians[key][0]:.0f} | {1e3 * q1:.0f}-{1e3 * q3:.0f} "
+            f"| {1e3 * medians[key][1]:.0f} |"
+        )
+    for index, what in enumerate(("wall", "CPU")):
+        ratios = [f"a/{k} = {medians['a'][index] / medians[k][index]:.3f}" for k in medians if k != "a"]
+        if "a" in medians and ratios:
+            print(f"{what} time ratios: {', '.join(ratios)}")
+
+
+if __name__ == "__main__":
+    main()

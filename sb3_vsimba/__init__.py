@@ -5,7 +5,7 @@ Importing the package registers the ``vsimba/...`` environment ids (see ``sb3_vs
 
 from sb3_vsimba import envs
 from sb3_vsimba.buffers import FrameStackReplayBuffer
-from sb3_vsimba.callbacks import VSimbaEvalCallback
+from sb3_vsimba.callbacks import DiagnosticsCallback, VSimbaEvalCallback
 from sb3_vsimba.checkpoints import ResumableCheckpointCallback, load_checkpoint, resume
 from sb3_vsimba.env_util import VSimbaEnv, heuristic_discount, make_vsimba_env
 from sb3_vsimba.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, VSimbaPolicy
@@ -16,6 +16,7 @@ from sb3_vsimba.vsimba_sac import VSimbaSAC
 
 __all__ = [
     "CnnPolicy",
+    "DiagnosticsCallback",
     "FrameStackReplayBuffer",
     "MlpPolicy",
     "MultiInputPolicy",

@@ -8,6 +8,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, sync_envs_normalization
 
+from sb3_vsimba.diagnostics_callback import DiagnosticsCallback
 from sb3_vsimba.envs.wrappers import ActionRepeat
 
 
@@ -191,3 +192,6 @@ class VSimbaEvalCallback(EvalCallback):
                         len(returns),
                     ]
                 )
+
+
+__all__ = ["DiagnosticsCallback", "VSimbaEvalCallback"]

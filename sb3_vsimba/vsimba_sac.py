@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
 from torch.nn import functional as F
 
 from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
 from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target
 from sb3_vsimba.policies import (
@@ -91,6 +92,8 @@ class VSimbaSAC(SAC):
         "CnnPolicy": CnnPolicy,
         "MlpPolicy": MlpPolicy,
         "MultiInputPolicy": MultiInputPolicy,
+        "DrQv2Policy": DrQv2Policy,
+        "ImpalaPolicy": ImpalaPolicy,
     }
     policy: VSimbaPolicy
     actor: VSimbaActor

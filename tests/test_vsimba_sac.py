@@ -302,3 +302,11 @@ def test_critic_loss_method_matches_train():
     th.manual_seed(5)
     model.train(1, 8)
     assert model.logger.name_to_value["train/critic_loss"] == pytest.approx(loss.item(), rel=1e-5)
+
+
+def test_comparison_policies_are_aliases():
+    from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
+
+    for name, cls in (("DrQv2Policy", DrQv2Policy), ("ImpalaPolicy", ImpalaPolicy)):
+        model = VSimbaSAC(name, RandomImageEnv(), buffer_size=10)
+        assert type(model.policy) is cls

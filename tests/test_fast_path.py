@@ -113,8 +113,14 @@ def test_cpu_chunks_give_the_whole_batch_result():
 
 def test_default_chunk_keeps_maps_small():
     enc = VSimbaEncoder(spaces.Box(0, 255, (9, 84, 84), np.uint8))
-    chunk = enc._chunk_size(th.zeros(256, 9, 84, 84, dtype=th.uint8))
+    batch = th.zeros(256, 9, 84, 84, dtype=th.uint8)
+    chunk = enc._chunk_size(batch)
     assert 1 <= chunk < 256 and chunk * 9 * 84 * 84 * 4 <= enc.cpu_chunk_bytes  # the input map is the largest
+    th.set_num_threads(2)
+    try:
+        assert enc._chunk_size(batch) == 256  # several threads: whole batches
+    finally:
+        th.set_num_threads(1)
 
 
 @pytest.mark.parametrize(("size", "edges"), [(84, [slice(0, 1)]), (15, [slice(0, 1), slice(7, 8)])])

@@ -135,8 +135,8 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
         """Sample squashed actions and their log-probabilities (tanh-corrected) from encoder features.
 
         The numbers of SB3's ``SquashedDiagGaussianDistribution.log_prob_from_params`` (same noise draw, same
-        ``1e-6`` in the tanh correction), written out: ``torch.distributions.Normal`` checks its arguments, one
-        host synchronisation each on a GPU, twice per update.
+        ``1e-6`` in the tanh correction), written out: ``torch.distributions.Normal`` checks its two arguments and
+        the sample, three host synchronisations per call on a GPU, two calls per update.
         """
         mean, log_std = self.dist_params(features.detach())
         noise = th.empty_like(mean).normal_()

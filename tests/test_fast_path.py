@@ -269,9 +269,10 @@ def test_compile_falls_back_to_eager_with_a_warning(monkeypatch):
 @pytest.mark.slow
 def test_compiled_update_matches_eager():
     eager = VSimbaSAC("CnnPolicy", RandomImageEnv(), buffer_size=50, learning_starts=10, seed=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a fallback would make this test vacuous
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         compiled = VSimbaSAC("CnnPolicy", RandomImageEnv(), buffer_size=50, learning_starts=10, seed=0, compile=True)
+    assert not [w for w in caught if "compile=True" in str(w.message)]  # a fallback would make this test vacuous
     assert compiled.policy.encoder._compiled_call_impl is not None
     compiled.policy.load_state_dict(copy.deepcopy(eager.policy.state_dict()))
     for model in (eager, compiled):

@@ -116,12 +116,35 @@ def test_a_backend_that_cannot_render_names_the_debian_packages():
     glfw = run_python(probe, MUJOCO_GL="glfw", DISPLAY=None, WAYLAND_DISPLAY=None)
     assert "cannot render offscreen with MUJOCO_GL=glfw" in glfw.stdout, glfw.stderr
     assert DEBIAN_PACKAGES["egl"] in glfw.stdout
-    osmesa = run_python(probe, MUJOCO_GL="osmesa")
+    osmesa = run_python(probe, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM=None)
     if ctypes.util.find_library("OSMesa") is None:
         assert f"apt-get install {DEBIAN_PACKAGES['osmesa']}" in osmesa.stdout, osmesa.stderr
     else:
         assert osmesa.stdout.startswith("rendered with osmesa"), osmesa.stderr
     assert issubclass(RenderingUnavailableError, RuntimeError)
+
+
+@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="needs libosmesa6 (installed by .ci/run)")
+def test_a_stale_pyopengl_platform_follows_mujoco_gl():
+    # MuJoCo's EGL module exports PYOPENGL_PLATFORM=egl, so children of a process that rendered with
+    # EGL inherit it; MUJOCO_GL=osmesa must still work there.
+    probe = "from sb3_vsimba.envs import check_rendering\nprint('rendered with', check_rendering())\n"
+    result = run_python(probe, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="egl")
+    assert result.stdout.startswith("rendered with osmesa"), result.stderr
+    assert "PYOPENGL_PLATFORM=egl conflicts with MUJOCO_GL=osmesa" in result.stderr
+
+
+def test_a_conflict_found_too_late_is_named_in_the_error():
+    # PyOpenGL already loaded with EGL: the platform cannot change any more, so the error says why.
+    probe = (
+        "import os\nos.environ['PYOPENGL_PLATFORM'] = 'egl'\nimport OpenGL.GL\n"
+        "os.environ['MUJOCO_GL'] = 'osmesa'\n"
+        "from sb3_vsimba.envs import check_rendering, RenderingUnavailableError\n"
+        "try:\n    print('rendered with', check_rendering())\n"
+        "except RenderingUnavailableError as error:\n    print(error)\n"
+    )
+    result = run_python(probe, MUJOCO_GL=None, PYOPENGL_PLATFORM=None)
+    assert "PYOPENGL_PLATFORM=egl is set and conflicts with MUJOCO_GL=osmesa" in result.stdout, result.stderr
 
 
 @pytest.mark.parametrize(

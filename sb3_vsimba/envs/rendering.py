@@ -32,14 +32,18 @@ class RenderingUnavailableError(RuntimeError):
 def configure_mujoco_gl() -> str | None:
     """Default ``MUJOCO_GL`` to ``egl`` when it is unset and there is no display.
 
-    A value the user set is left alone, and so is a machine with a display (where MuJoCo's GLFW
-    default works). Setting it after MuJoCo or dm_control loaded its GL module would have no
-    effect, so that case warns instead of pretending.
+    A value the user set is left alone (a stale, conflicting ``PYOPENGL_PLATFORM`` is made to follow
+    it), and so is a machine with a display (where MuJoCo's GLFW default works). Setting it after
+    MuJoCo or dm_control loaded its GL module would have no effect, so that case warns instead of
+    pretending.
 
     :return: the value of ``MUJOCO_GL`` now in effect (``None`` when it stays unset)
     """
-    if "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
-        return os.environ.get("MUJOCO_GL")
+    if "MUJOCO_GL" in os.environ:
+        _align_pyopengl_platform(os.environ["MUJOCO_GL"].lower().strip())
+        return os.environ["MUJOCO_GL"]
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
     loaded = [name for name in _GL_MODULES if name in sys.modules]
     if loaded:
         warnings.warn(
@@ -53,7 +57,34 @@ def configure_mujoco_gl() -> str | None:
     return "egl"
 
 
+def _align_pyopengl_platform(backend: str) -> None:
+    """Make a stale ``PYOPENGL_PLATFORM`` follow ``MUJOCO_GL`` for the headless backends.
+
+    MuJoCo's EGL and OSMesa modules set ``PYOPENGL_PLATFORM`` in ``os.environ`` when they load, so
+    a child process started from a process that rendered with EGL inherits
+    ``PYOPENGL_PLATFORM=egl``; with ``MUJOCO_GL=osmesa`` MuJoCo then refuses to start. ``MUJOCO_GL``
+    is the documented switch, so it wins, with a warning, as long as PyOpenGL is not loaded yet.
+    """
+    platform = os.environ.get("PYOPENGL_PLATFORM")
+    if backend not in DEBIAN_PACKAGES or platform is None or platform.lower().strip() == backend:
+        return
+    if "OpenGL" in sys.modules:
+        return  # too late to change; check_rendering names the conflict if rendering fails
+    warnings.warn(
+        f"PYOPENGL_PLATFORM={platform} conflicts with MUJOCO_GL={backend}; using PYOPENGL_PLATFORM={backend}. "
+        "Unset PYOPENGL_PLATFORM (or set it to the same backend) to silence this warning.",
+        stacklevel=3,
+    )
+    os.environ["PYOPENGL_PLATFORM"] = backend
+
+
 def _install_hint(backend: str) -> str:
+    platform = os.environ.get("PYOPENGL_PLATFORM")
+    if backend in DEBIAN_PACKAGES and platform is not None and platform.lower().strip() != backend:
+        return (
+            f"PYOPENGL_PLATFORM={platform} is set and conflicts with MUJOCO_GL={backend}: unset PYOPENGL_PLATFORM "
+            f"(or set it to {backend}) before Python starts."
+        )
     if backend in DEBIAN_PACKAGES:
         return f"On Debian/Ubuntu: `apt-get install {DEBIAN_PACKAGES[backend]}`."
     return (

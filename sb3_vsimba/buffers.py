@@ -490,7 +490,14 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         :param copy: Copy NumPy data on the CPU. Unlike SB3's default, ``False``: every array ``_get_samples``
             converts is already a fresh gather (fancy indexing copies), and copying a pixel batch again costs
             more than gathering it.
+
+        For a CUDA ``device`` the batch goes through page-locked memory (torch's caching host allocator, which
+        keeps a block until the copy reading it has finished) with a non-blocking copy, so sampling the next
+        batch on the host overlaps the transfer of this one instead of waiting for it (SB3's ``th.tensor`` copy
+        is synchronous from pageable memory).
         """
         if isinstance(array, th.Tensor):
-            return array.to(self.device)
+            return array.to(self.device, non_blocking=array.is_pinned())
+        if self.device.type == "cuda":
+            return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
         return super().to_torch(array, copy=copy)

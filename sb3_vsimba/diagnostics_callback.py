@@ -13,12 +13,13 @@ parameters with and without the callback (tested inside ``learn()`` on a rendere
 
 Cost of one call with the defaults (batch 256, Lanczos capped at 20 Hessian-vector products) on 9x84x84 frame
 stacks (cartpole, A = 1), measured with ``python benchmarks/diagnostics_compare.py --time-calls --diag-batch-size
-256`` on the 2-core development CPU under ``nice -n 10`` while other jobs loaded it (so +-50%): V-Simba
-(``CnnPolicy``) 149 s, the time of 21 training updates at batch 256 (7.2 s each there); DrQ-v2
-(``DrQv2Policy``) 59 s, 12 updates (4.8 s each). The first call of a process is slower (one-time kernel
-set-up). The sharpness dominates: each Hessian-vector product is a double backward through encoder and critic,
-4-6 times a critic-loss backward (see :mod:`sb3_vsimba.diagnostics`); everything else is three no-grad forward
-passes and two backward passes. At the paper's rate (every 10,000 updates) that is about 0.2% of training.
+256`` on the 2-core development CPU (median of two calls after a warm-up): V-Simba (``CnnPolicy``) 11.4 s, the
+time of 18 training updates at batch 256 (0.65 s each); DrQ-v2 (``DrQv2Policy``) 12.8 s, 15 updates (0.87 s
+each). With other jobs loading the CPU the same measurement gave 149 s / 21 updates and 59 s / 12 updates. The
+first call of a process is slower (one-time kernel set-up). The sharpness dominates: each Hessian-vector product
+is a double backward through encoder and critic, 4-6 times a critic-loss backward (see
+:mod:`sb3_vsimba.diagnostics`); everything else is three no-grad forward passes and two backward passes. At the
+paper's rate (every 10,000 updates) that is about 0.2% of training.
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
-from torch.nn import functional as F
 
 from sb3_vsimba.diagnostics import (
     ActivationRecorder,
@@ -45,19 +45,11 @@ from sb3_vsimba.diagnostics import (
     feature_diversity,
     sharpness,
 )
-from sb3_vsimba.distributional import categorical_loss, categorical_td_target
 from sb3_vsimba.policies import VSimbaPolicy
 from sb3_vsimba.torch_layers import VSimbaConvBlock
 
 if TYPE_CHECKING:
     from sb3_vsimba.vsimba_sac import VSimbaSAC
-
-
-def _temperature(model: VSimbaSAC) -> th.Tensor:
-    """The current entropy coefficient ``alpha`` (a constant)."""
-    if model.log_ent_coef is not None:
-        return th.exp(model.log_ent_coef.detach())
-    return model.ent_coef_tensor
 
 
 def critic_loss_closure(
@@ -67,10 +59,10 @@ def critic_loss_closure(
     The critic + encoder loss of ``VSimbaSAC.train`` (step 3, spec "Losses") on a fixed batch, as a function of
     the encoder's and critic heads' parameters.
 
-    The TD target is built once, here, from the current actor and temperature (next actions sampled from torch's
-    global RNG), the online encoder at ``s'`` and the target head, exactly as ``train`` builds it; the returned
-    closure recomputes only the online side, so it can be differentiated twice (:func:`~sb3_vsimba.diagnostics.
-    sharpness`).
+    The TD target is built once, here, by the same ``VSimbaSAC._critic_target`` that ``train`` uses (current actor
+    and temperature, next actions sampled from torch's global RNG, online encoder at ``s'``, target head); the
+    returned closure recomputes only the online side (``VSimbaSAC._critic_loss_to``), so it can be differentiated
+    twice (:func:`~sb3_vsimba.diagnostics.sharpness`).
 
     :param model: the VSimbaSAC model
     :param data: the replay batch (rewards, discounts, dones and actions are read from it)
@@ -78,30 +70,13 @@ def critic_loss_closure(
     :param next_observations: ``data.next_observations`` likewise
     :return: a zero-argument callable returning the scalar loss
     """
-    policy = model.policy
-    encoder, critic, q_networks = policy.encoder, policy.critic, policy.critic.q_networks
-    alpha = _temperature(model)
-    discounts = data.discounts if data.discounts is not None else th.full_like(data.rewards, model.gamma)
+    encoder, critic = model.policy.encoder, model.policy.critic
     with th.no_grad():
         next_features = critic.extract_features(next_observations, encoder)
-        next_actions, next_log_prob = policy.actor.action_log_prob_from_features(next_features)
-        next_outputs = policy.critic_target(next_features, next_actions)
-        entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
-        if q_networks.categorical:
-            lowest = policy.critic_target.expected(next_outputs).argmin(dim=0)
-            next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
-            target = categorical_td_target(
-                data.rewards, discounts, data.dones, F.softmax(next_logits, dim=-1), entropy_bonus, q_networks.support
-            )
-        else:
-            next_q = policy.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
-            target = data.rewards + discounts * (1.0 - data.dones) * (next_q + entropy_bonus)
+    target = model._critic_target(next_features, data.rewards, model._discounts(data), data.dones, model._ent_coef())
 
     def loss() -> th.Tensor:
-        outputs = q_networks(critic.extract_features(observations, encoder), data.actions)
-        if q_networks.categorical:
-            return sum(categorical_loss(logits, target) for logits in outputs)  # type: ignore[return-value]
-        return sum(F.mse_loss(q, target) for q in outputs)  # type: ignore[return-value]
+        return model._critic_loss_to(critic.extract_features(observations, encoder), data.actions, target)
 
     return loss
 
@@ -211,7 +186,7 @@ def compute_diagnostics(
         critic_grads = th.autograd.grad(critic_loss, critic_params, allow_unused=True)
         actions_pi, log_prob = actor.action_log_prob_from_features(features)
         q_pi = q_networks.q_values(features, actions_pi).min(dim=0).values
-        actor_loss = (_temperature(model) * log_prob - q_pi).mean()
+        actor_loss = (model._ent_coef() * log_prob - q_pi).mean()
         actor_grads = th.autograd.grad(actor_loss, groups["actor"], allow_unused=True)
     grads = {
         "encoder": critic_grads[: len(groups["encoder"])],

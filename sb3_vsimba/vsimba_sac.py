@@ -227,18 +227,11 @@ class VSimbaSAC(SAC):
             return {k: random_shift(v, self.image_pad) if v.dim() == 4 else v for k, v in obs.items()}
         return random_shift(obs, self.image_pad) if obs.dim() == 4 else obs
 
-    def _critic_loss(
-        self,
-        features: th.Tensor,
-        next_features: th.Tensor,
-        actions: th.Tensor,
-        rewards: th.Tensor,
-        discounts: th.Tensor,
-        dones: th.Tensor,
-        alpha: th.Tensor,
+    def _critic_target(
+        self, next_features: th.Tensor, rewards: th.Tensor, discounts: th.Tensor, dones: th.Tensor, alpha: th.Tensor
     ) -> th.Tensor:
-        """The critic loss on encoder features: cross-entropy to the projected soft categorical TD target of the
-        current actor and temperature and the target head (spec, "Losses"), or the MSE to the scalar target."""
+        """The soft TD target of the current actor and temperature and the target head (spec, "Losses"): the
+        projected categorical distribution ``(B, n_atoms)``, or the scalar target ``(B, 1)`` of the MSE critic."""
         q_networks = self.critic.q_networks
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob_from_features(next_features)
@@ -249,14 +242,32 @@ class VSimbaSAC(SAC):
                 lowest = self.critic_target.expected(next_outputs).argmin(dim=0)
                 next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
                 next_probs = F.softmax(next_logits, dim=-1)
-                target = categorical_td_target(rewards, discounts, dones, next_probs, entropy_bonus, q_networks.support)
-            else:
-                next_q = self.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
-                target = rewards + discounts * (1.0 - dones) * (next_q + entropy_bonus)
+                return categorical_td_target(rewards, discounts, dones, next_probs, entropy_bonus, q_networks.support)
+            next_q = self.critic_target.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
+            return rewards + discounts * (1.0 - dones) * (next_q + entropy_bonus)
+
+    def _critic_loss_to(self, features: th.Tensor, actions: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """The loss of every critic head towards a fixed ``target`` of :meth:`_critic_target`: cross-entropy for
+        the categorical critic, MSE for the scalar one, summed over the heads."""
+        q_networks = self.critic.q_networks
         outputs = q_networks(features, actions)
         if q_networks.categorical:
             return th.stack([categorical_loss(logits, target) for logits in outputs]).sum()
         return th.stack([F.mse_loss(q, target) for q in outputs]).sum()
+
+    def _critic_loss(
+        self,
+        features: th.Tensor,
+        next_features: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        discounts: th.Tensor,
+        dones: th.Tensor,
+        alpha: th.Tensor,
+    ) -> th.Tensor:
+        """The critic loss on encoder features, towards the target built from ``next_features``."""
+        target = self._critic_target(next_features, rewards, discounts, dones, alpha)
+        return self._critic_loss_to(features, actions, target)
 
     def critic_loss(self, replay_data: ReplayBufferSamples, augment: bool = True) -> th.Tensor:
         """The critic (and encoder) loss of :meth:`train` on a replay batch, with the current networks and

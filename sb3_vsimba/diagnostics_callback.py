@@ -13,8 +13,8 @@ parameters with and without the callback (tested inside ``learn()`` on a rendere
 
 Cost of one call with the defaults (batch 256, Lanczos capped at 20 Hessian-vector products) on 9x84x84 frame
 stacks (cartpole, A = 1), measured with ``python benchmarks/diagnostics_compare.py --time-calls --diag-batch-size
-256`` on the 2-core development CPU (median of two calls after a warm-up): V-Simba (``CnnPolicy``) 11.4 s, the
-time of 18 training updates at batch 256 (0.65 s each); DrQ-v2 (``DrQv2Policy``) 12.8 s, 15 updates (0.87 s
+256`` on the idle 2-core development CPU (median of two calls after a warm-up): V-Simba (``CnnPolicy``) 15.5 s,
+the time of 26 training updates at batch 256 (0.60 s each); DrQ-v2 (``DrQv2Policy``) 12.4 s, 13 updates (0.96 s
 each). With other jobs loading the CPU the same measurement gave 149 s / 21 updates and 59 s / 12 updates. The
 first call of a process is slower (one-time kernel set-up). The sharpness dominates: each Hessian-vector product
 is a double backward through encoder and critic, 4-6 times a critic-loss backward (see

@@ -239,13 +239,14 @@ class VSimbaEncoder(BaseFeaturesExtractor):
 
     #: uint8 images may be passed unscaled: the encoder maps them to ``x / 255`` itself (see the module docstring).
     scales_uint8_images = True
-    #: On the CPU with one intra-op thread, a batch goes through the encoder in chunks whose largest feature map
-    #: takes at most this many bytes (0: whole batches). glibc hands freed blocks above 32 MB back to the OS, so
-    #: batch-sized maps (65 MB at batch 256) would be page-faulted in afresh at every call (1.24 s instead of
-    #: 1.02 s of CPU per update in benchmarks/README_speed.md); chunk-sized ones are recycled. With more threads
-    #: every chunk's operators are parallel regions of their own, which cost more than that on a shared CPU
-    #: (measured: 3.2 s -> 6.0 s per update at 2 threads), and where the allocator keeps freed memory anyway
-    #: (``MALLOC_MMAP_MAX_=0``) chunks cost about 3%: set 0 there. The samples are independent: same result.
+    #: On the CPU, a batch goes through the encoder in chunks whose largest feature map takes at most this many
+    #: bytes (0: whole batches). glibc hands freed blocks above 32 MB back to the OS, so batch-sized maps (65 MB at
+    #: batch 256) would be page-faulted in afresh at every call; chunk-sized ones are recycled. Measured per
+    #: update (benchmarks/README.md, idle 2-core CPU): 1 thread 1.24 -> 1.02 s of CPU, 2 threads 709 -> 513 ms
+    #: wall. On an oversubscribed CPU with OpenMP's default spinning waits the extra parallel regions cost more
+    #: than that (3.2 -> 6.0 s at 2 threads, load average 8; ``OMP_WAIT_POLICY=PASSIVE`` fixes it), and where the
+    #: allocator keeps freed memory anyway (``MALLOC_MMAP_MAX_=0``) chunks cost about 3%: set 0 there. The samples
+    #: are independent: same result.
     cpu_chunk_bytes = 16 * 2**20
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
@@ -260,7 +261,6 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         if (
             observations.device.type != "cpu"
             or self.cpu_chunk_bytes <= 0
-            or th.get_num_threads() > 1
             or th.compiler.is_compiling()
         ):
             return observations.shape[0]

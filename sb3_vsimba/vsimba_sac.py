@@ -78,7 +78,7 @@ class VSimbaSAC(SAC):
     :param image_pad: random-shift range in pixels (4; 0 disables augmentation)
     :param compile: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so parameter names
         and saved models are unchanged). Meant for GPUs, where it is unmeasured so far; on the benchmark CPU it is
-        slower than eager (benchmarks/README_speed.md). Where ``torch.compile`` cannot run (no compiler toolchain,
+        slower than eager (benchmarks/README.md). Where ``torch.compile`` cannot run (no compiler toolchain,
         unsupported platform) a warning says so and the networks stay eager.
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder

@@ -118,9 +118,11 @@ def test_default_chunk_keeps_maps_small():
     assert 1 <= chunk < 256 and chunk * 9 * 84 * 84 * 4 <= enc.cpu_chunk_bytes  # the input map is the largest
     th.set_num_threads(2)
     try:
-        assert enc._chunk_size(batch) == 256  # several threads: whole batches
+        assert enc._chunk_size(batch) == chunk  # any number of threads
     finally:
         th.set_num_threads(1)
+    enc.cpu_chunk_bytes = 0
+    assert enc._chunk_size(batch) == 256  # switched off: whole batches
 
 
 @pytest.mark.parametrize(("size", "edges"), [(84, [slice(0, 1)]), (15, [slice(0, 1), slice(7, 8)])])

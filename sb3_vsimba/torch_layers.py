@@ -258,11 +258,7 @@ class VSimbaEncoder(BaseFeaturesExtractor):
 
     def _chunk_size(self, observations: th.Tensor) -> int:
         # torch.compile plans its own memory: chunks would only multiply its graphs.
-        if (
-            observations.device.type != "cpu"
-            or self.cpu_chunk_bytes <= 0
-            or th.compiler.is_compiling()
-        ):
+        if observations.device.type != "cpu" or self.cpu_chunk_bytes <= 0 or th.compiler.is_compiling():
             return observations.shape[0]
         return max(1, self.cpu_chunk_bytes // (self._largest_map * self.stem.weight.element_size()))
 

@@ -63,6 +63,9 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
     """The V-Simba actor: ``ResidualMLP(features_dim, 128, 1 block)`` and a tanh-squashed Gaussian whose
     log-std is squashed into ``[-10, 2]`` (spec, "Predictor heads"). Deterministic actions are ``tanh(mean)``.
 
+    Comparison actors (``sb3_vsimba.baselines``) subclass it and override :meth:`make_trunk` and
+    :attr:`init_weights`; the ``mu`` and ``log_std`` heads and the sampling stay as here.
+
     :param observation_space: observation space
     :param action_space: a ``Box`` action space
     :param features_extractor: the shared encoder (its output is detached here)
@@ -76,6 +79,9 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
     """
 
     action_space: spaces.Box
+
+    #: Initialisation of the trunk and the heads: orthogonal weights (gain 1), zero biases (spec, "Encoder").
+    init_weights = staticmethod(orthogonal_init)
 
     def __init__(
         self,
@@ -105,23 +111,30 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
             use_residual,
         )
         action_dim = get_action_dim(action_space)
-        self.trunk = ResidualMLP(features_dim, hidden_dim, num_blocks, use_layer_norm, layer_norm_affine, use_residual)
+        self.trunk = self.make_trunk()
         self.mu = nn.Linear(hidden_dim, action_dim)
         self.log_std = nn.Linear(hidden_dim, action_dim)
         self.action_dist = SquashedDiagGaussianDistribution(action_dim)
         for module in (self.trunk, self.mu, self.log_std):
-            module.apply(orthogonal_init)
+            module.apply(self.init_weights)
+
+    def make_trunk(self) -> nn.Module:
+        """The trunk from ``features_dim`` encoder features to ``hidden_dim`` outputs, from the constructor
+        arguments stored on ``self``."""
+        return ResidualMLP(
+            self.features_dim,
+            self.hidden_dim,
+            self.num_blocks,
+            self.use_layer_norm,
+            self.layer_norm_affine,
+            self.use_residual,
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
+        # Every constructor argument is stored under its own name, a subclass's too (DrQv2Actor's trunk_dim).
         data.update(
-            features_extractor=self.features_extractor,
-            features_dim=self.features_dim,
-            hidden_dim=self.hidden_dim,
-            num_blocks=self.num_blocks,
-            use_layer_norm=self.use_layer_norm,
-            layer_norm_affine=self.layer_norm_affine,
-            use_residual=self.use_residual,
+            {name: getattr(self, name) for name in inspect.signature(type(self)).parameters if name not in data}
         )
         return data
 

@@ -30,9 +30,7 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
@@ -127,6 +125,8 @@ class DrQv2Actor(VSimbaActor):
     :param normalize_images: divide uint8 images by 255 (SB3's preprocessing)
     """
 
+    init_weights = staticmethod(drqv2_init)
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -137,33 +137,18 @@ class DrQv2Actor(VSimbaActor):
         hidden_dim: int = 1024,
         normalize_images: bool = True,
     ):
-        # VSimbaActor.__init__ would build V-Simba's residual trunk; only its BasePolicy part is wanted here.
-        BasePolicy.__init__(
-            self,
+        self.trunk_dim = trunk_dim  # read by make_trunk, which VSimbaActor.__init__ calls
+        super().__init__(
             observation_space,
             action_space,
-            features_extractor=features_extractor,
+            features_extractor,
+            features_dim,
+            hidden_dim=hidden_dim,
             normalize_images=normalize_images,
-            squash_output=True,
         )
-        self.features_dim, self.trunk_dim, self.hidden_dim = features_dim, trunk_dim, hidden_dim
-        action_dim = get_action_dim(action_space)
-        self.trunk = nn.Sequential(drqv2_trunk(features_dim, trunk_dim), drqv2_mlp(trunk_dim, hidden_dim))
-        self.mu = nn.Linear(hidden_dim, action_dim)
-        self.log_std = nn.Linear(hidden_dim, action_dim)
-        self.action_dist = SquashedDiagGaussianDistribution(action_dim)
-        for module in (self.trunk, self.mu, self.log_std):
-            module.apply(drqv2_init)
 
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = BasePolicy._get_constructor_parameters(self)
-        data.update(
-            features_extractor=self.features_extractor,
-            features_dim=self.features_dim,
-            trunk_dim=self.trunk_dim,
-            hidden_dim=self.hidden_dim,
-        )
-        return data
+    def make_trunk(self) -> nn.Module:
+        return nn.Sequential(drqv2_trunk(self.features_dim, self.trunk_dim), drqv2_mlp(self.trunk_dim, self.hidden_dim))
 
 
 class DrQv2QNetworks(nn.Module):

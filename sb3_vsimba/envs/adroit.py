@@ -4,7 +4,7 @@ import gymnasium as gym
 
 from sb3_vsimba.envs.extras import import_extra
 from sb3_vsimba.envs.registration import ACTION_REPEAT, ADROIT_TASKS, SUITES, unknown_name_error
-from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
+from sb3_vsimba.envs.rendering import check_render_mode, make_mujoco_pixel_env
 from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
 
 #: The fixed camera used for all three tasks. Of the two cameras every Adroit model has,
@@ -39,33 +39,19 @@ def make_adroit_env(
     :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
     """
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"Pixel envs render with render_mode='rgb_array', got {render_mode!r}")
+    check_render_mode(render_mode)
     if task not in ADROIT_TASKS:
         raise unknown_name_error("Adroit task", task, ADROIT_TASKS)
     gymnasium_robotics = import_extra("gymnasium_robotics", "adroit")
     gym.register_envs(gymnasium_robotics)
-    check_rendering()
-    check_image_size(image_size)  # gymnasium's MujocoEnv sizes the framebuffer to the frame
-    camera_kwarg = {"camera_name": camera} if isinstance(camera, str) else {"camera_id": camera}
-    env = gym.make(
+    env, _ = make_mujoco_pixel_env(
         f"AdroitHand{task.capitalize()}-v1",
+        image_size,
+        camera,
+        shadows,
         reward_type="sparse" if sparse else "dense",
         max_episode_steps=SUITES["adroit"].env_steps_per_episode,
-        render_mode="rgb_array",
-        width=image_size,
-        height=image_size,
-        disable_env_checker=True,
-        **camera_kwarg,
     )
-    model = env.unwrapped.model
-    try:
-        resolve_camera(camera, [model.camera(index).name for index in range(model.ncam)])
-    except ValueError:
-        env.close()
-        raise
-    if not shadows:
-        disable_shadows(model)
     env = ActionRepeat(env, action_repeat)
     if sparse:
         env = SuccessReward(env)

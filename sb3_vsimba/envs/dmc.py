@@ -6,7 +6,13 @@ from gymnasium import spaces
 
 from sb3_vsimba.envs.extras import import_extra
 from sb3_vsimba.envs.registration import ACTION_REPEAT, DMC_TASKS, unknown_name_error
-from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
+from sb3_vsimba.envs.rendering import (
+    check_image_size,
+    check_render_mode,
+    check_rendering,
+    disable_shadows,
+    resolve_camera,
+)
 from sb3_vsimba.envs.wrappers import ActionRepeat, PixelObservation
 
 #: Camera per domain (spec): id 2 (``"y"``) for quadruped, 0 otherwise.
@@ -57,8 +63,7 @@ def make_dmc_env(
     :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
     """
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"Pixel envs render with render_mode='rgb_array', got {render_mode!r}")
+    check_render_mode(render_mode)
     if (domain, task) not in DMC_TASKS:
         raise unknown_name_error("DMC task", f"{domain}-{task}", (f"{d}-{t}" for d, t in DMC_TASKS))
     suite = import_extra("dm_control.suite", "dmc")

@@ -7,7 +7,7 @@ import numpy as np
 
 from sb3_vsimba.envs.extras import import_extra
 from sb3_vsimba.envs.registration import ACTION_REPEAT, METAWORLD_TASKS, unknown_name_error
-from sb3_vsimba.envs.rendering import check_image_size, check_rendering, disable_shadows, resolve_camera
+from sb3_vsimba.envs.rendering import check_render_mode, make_mujoco_pixel_env
 from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
 
 #: The spec's camera: ``corner2`` moved to this position (where the built-in ``corner4`` sits).
@@ -94,34 +94,16 @@ def make_metaworld_env(
     :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
     """
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"Pixel envs render with render_mode='rgb_array', got {render_mode!r}")
+    check_render_mode(render_mode)
     if task not in METAWORLD_TASKS:
         raise unknown_name_error("Meta-World v3 task", task, METAWORLD_TASKS)
     import_extra("metaworld", "metaworld")  # registers Meta-World/MT1 with gymnasium
-    check_rendering()
-    check_image_size(image_size)  # gymnasium's MujocoEnv sizes the framebuffer to the frame
-    camera_kwarg = {"camera_name": camera} if isinstance(camera, str) else {"camera_id": camera}
-    env = gym.make(
-        "Meta-World/MT1",
-        env_name=f"{task}-v3",
-        seed=VARIATIONS_SEED,
-        render_mode="rgb_array",
-        width=image_size,
-        height=image_size,
-        disable_env_checker=True,
-        **camera_kwarg,
+    env, camera_id = make_mujoco_pixel_env(
+        "Meta-World/MT1", image_size, camera, shadows, env_name=f"{task}-v3", seed=VARIATIONS_SEED
     )
     model = env.unwrapped.model
-    try:
-        camera_id = resolve_camera(camera, [model.camera(index).name for index in range(model.ncam)])
-    except ValueError:
-        env.close()
-        raise
     if camera_id >= 0 and model.camera(camera_id).name == "corner2":
         model.cam_pos[camera_id] = CORNER2_POSITION
-    if not shadows:
-        disable_shadows(model)
     env = ActionRepeat(MetaWorldEnv(env, camera_id), action_repeat)
     if sparse:
         env = SuccessReward(env)

@@ -1,4 +1,5 @@
-"""Headless MuJoCo rendering: the ``MUJOCO_GL`` default, a GL probe, camera and image-size checks.
+"""Headless MuJoCo rendering: the ``MUJOCO_GL`` default, a GL probe, camera and image-size checks, and the
+checks and ``gym.make`` the suite factories share.
 
 Rendering is 95-99% of a pixel env step's cost on CPU (spec, "Environments"), and it is the part
 that fails on a fresh headless machine. MuJoCo and dm_control read ``MUJOCO_GL`` once, when their
@@ -12,6 +13,8 @@ import sys
 import warnings
 from collections.abc import Sequence
 from typing import Any
+
+import gymnasium as gym
 
 #: Modules that read ``MUJOCO_GL`` (or ``PYOPENGL_PLATFORM``) at import time.
 _GL_MODULES = ("mujoco.gl_context", "dm_control._render", "OpenGL")
@@ -177,3 +180,48 @@ def disable_shadows(model: Any) -> None:
     :param model: a ``mujoco.MjModel`` (or dm_control's wrapper of one)
     """
     model.vis.quality.shadowsize = 0
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """Pixel envs take their observations from ``render()``, so they render with ``"rgb_array"`` only.
+
+    :param render_mode: a suite factory's ``render_mode`` (``None`` means ``"rgb_array"``)
+    """
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"Pixel envs render with render_mode='rgb_array', got {render_mode!r}")
+
+
+def make_mujoco_pixel_env(
+    env_id: str, image_size: int, camera: int | str, shadows: bool, **make_kwargs: Any
+) -> tuple[gym.Env, int]:
+    """``gym.make`` a gymnasium ``MujocoEnv`` (Adroit, Meta-World) that renders ``image_size`` square frames from
+    ``camera``, after checking that offscreen GL works and that the size is valid.
+
+    :param env_id: the gymnasium id
+    :param image_size: frame height and width (gymnasium's ``MujocoEnv`` sizes the framebuffer to the frame)
+    :param camera: camera name or id, checked against the model's cameras
+    :param shadows: ``False`` turns shadows off (:func:`disable_shadows`)
+    :param make_kwargs: the env's own keyword arguments
+    :return: the env and the id of its camera
+    """
+    check_rendering()
+    check_image_size(image_size)
+    camera_kwarg = {"camera_name": camera} if isinstance(camera, str) else {"camera_id": camera}
+    env = gym.make(
+        env_id,
+        render_mode="rgb_array",
+        width=image_size,
+        height=image_size,
+        disable_env_checker=True,
+        **camera_kwarg,
+        **make_kwargs,
+    )
+    model = env.unwrapped.model
+    try:
+        camera_id = resolve_camera(camera, [model.camera(index).name for index in range(model.ncam)])
+    except ValueError:
+        env.close()
+        raise
+    if not shadows:
+        disable_shadows(model)
+    return env, camera_id

@@ -1,6 +1,10 @@
-"""Small synthetic environments for fast tests (real rendered envs are tested in test_envs.py)."""
+"""Small synthetic environments for fast tests (real rendered envs are tested in test_envs.py), and the recording of
+replay-buffer transitions that the buffer tests share."""
 
 from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -55,3 +59,18 @@ class DictImageEnv(RandomImageEnv):
     def step(self, action):
         _, r, term, trunc, info = super().step(action)
         return self._obs(), r, term, trunc, info
+
+
+def record_transitions(venv: Any, actions: Iterable[np.ndarray]) -> list[tuple]:
+    """Step ``venv`` from a reset with each batch of ``actions``; the transitions as SB3's
+    ``OffPolicyAlgorithm._store_transition`` hands them to ``add`` (the terminal stacks as next_obs)."""
+    obs = venv.reset()
+    transitions = []
+    for action in actions:
+        new_obs, reward, done, infos = venv.step(action)
+        next_obs = new_obs.copy()
+        for i in np.flatnonzero(done):
+            next_obs[i] = infos[i]["terminal_observation"]
+        transitions.append((obs, next_obs, action, reward, done, infos))
+        obs = new_obs
+    return transitions

@@ -11,6 +11,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from gymnasium.wrappers import FrameStackObservation, ReshapeObservation
+from helpers import record_transitions
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
@@ -87,20 +88,11 @@ def sb3_stacked(frame_shape: tuple[int, ...], channels_order: str, n_envs: int =
 
 
 def record(venv: VecEnv, n_steps: int, seed: int = 0) -> list[tuple]:
-    """Transitions as SB3's OffPolicyAlgorithm._store_transition hands them to ``add``."""
+    """``n_steps`` transitions of random actions from the seeded action space (:func:`record_transitions`)."""
     venv.seed(seed)
     venv.action_space.seed(seed)
-    obs = venv.reset()
-    transitions = []
-    for _ in range(n_steps):
-        action = np.stack([venv.action_space.sample() for _ in range(venv.num_envs)])
-        new_obs, reward, done, infos = venv.step(action)
-        next_obs = new_obs.copy()
-        for i in np.flatnonzero(done):
-            next_obs[i] = infos[i]["terminal_observation"]
-        transitions.append((obs, next_obs, action, reward, done, infos))
-        obs = new_obs
-    return transitions
+    actions = (np.stack([venv.action_space.sample() for _ in range(venv.num_envs)]) for _ in range(n_steps))
+    return record_transitions(venv, actions)
 
 
 def make_pair(

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
+from helpers import record_transitions
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from stable_baselines3.common.buffers import NStepReplayBuffer
@@ -231,19 +232,10 @@ def assert_same_statistics(before: tuple[dict, np.ndarray], after: tuple[dict, n
 
 
 def record(venv: Any, steps: int) -> list[tuple]:
-    """Transitions as SB3's ``_store_transition`` hands them to ``add`` (terminal stacks as next_obs)."""
+    """``steps`` transitions of uniform random actions (:func:`record_transitions`)."""
     rng = np.random.default_rng(0)
-    obs = venv.reset()
-    transitions = []
-    for _ in range(steps):
-        action = rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32)
-        new_obs, reward, done, infos = venv.step(action)
-        next_obs = new_obs.copy()
-        for i in np.flatnonzero(done):
-            next_obs[i] = infos[i]["terminal_observation"]
-        transitions.append((obs, next_obs, action, reward, done, infos))
-        obs = new_obs
-    return transitions
+    actions = (rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32) for _ in range(steps))
+    return record_transitions(venv, actions)
 
 
 def corruptions(transition: tuple, rng: np.random.Generator) -> list[tuple[str, tuple]]:

@@ -29,8 +29,9 @@ their last stored transitions marked as truncated (bootstrapped, never crossed b
 What a resumed run appends to rather than restarts: ``num_timesteps`` (the x-axis), the learning-rate schedule's
 progress, the tensorboard run (SB3's ``reset_num_timesteps=False`` continues the latest ``<tb_log_name>_<N>``
 folder) and the evaluations. Logged points between the checkpoint and the kill are logged again by the resumed
-run (tensorboard shows both); ``Monitor`` CSV files are the env builder's business (SB3's ``Monitor`` rewrites
-them unless built with ``override_existing=False``).
+run; tensorboard hides the killed run's copies (:class:`TensorboardPurge`, SummaryWriter's ``purge_step``).
+``Monitor`` CSV files are the env builder's business (SB3's ``Monitor`` rewrites them unless built with
+``override_existing=False``).
 
 Writing: into ``save_path/.tmp-checkpoint_<steps>_steps-<pid>``, every file and the folder fsync'ed, a
 ``manifest.json`` listing the files and their sizes written last, then renamed to
@@ -73,6 +74,7 @@ from stable_baselines3.common.callbacks import (
     StopTrainingOnMaxEpisodes,
     StopTrainingOnNoModelImprovement,
 )
+from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
@@ -311,10 +313,35 @@ def _copy_atomically(source: Path, target: Path) -> None:
 # -- callbacks ----------------------------------------------------------------------------------------------------
 
 
+class TensorboardPurge(BaseCallback):
+    """Hides the tensorboard points of the current run folder at or after ``step`` (SummaryWriter's
+    ``purge_step``): those a killed run logged after its last checkpoint, which the resumed run logs again.
+    :func:`resume` adds it; it has no state to checkpoint.
+
+    :param step: the first agent step of the resumed run
+    """
+
+    def __init__(self, step: int) -> None:
+        super().__init__()
+        self.step = step
+
+    def _on_training_start(self) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        for output in self.model.logger.output_formats:
+            if isinstance(output, TensorBoardOutputFormat):
+                log_dir = output.writer.get_logdir()
+                output.writer.close()
+                output.writer = SummaryWriter(log_dir=log_dir, purge_step=self.step)
+
+    def _on_step(self) -> bool:
+        return True
+
+
 def callback_tree(callback: MaybeCallback) -> list[BaseCallback]:
     """The callbacks of a ``learn(callback=...)`` argument, depth first, without the containers
-    (lists, ``CallbackList``) and without what ``learn()`` adds itself (``ProgressBarCallback``, the
-    ``ConvertCallback`` of a plain function).
+    (lists, ``CallbackList``) and without what ``learn()`` and :func:`resume` add themselves
+    (``ProgressBarCallback``, the ``ConvertCallback`` of a plain function, :class:`TensorboardPurge`).
 
     :param callback: a callback, a list of callbacks, or ``None``
     """
@@ -324,7 +351,9 @@ def callback_tree(callback: MaybeCallback) -> list[BaseCallback]:
         return [node for child in callback for node in callback_tree(child)]
     if isinstance(callback, CallbackList):
         return callback_tree(callback.callbacks)
-    if not isinstance(callback, BaseCallback) or isinstance(callback, (ProgressBarCallback, ConvertCallback)):
+    if not isinstance(callback, BaseCallback) or isinstance(
+        callback, (ProgressBarCallback, ConvertCallback, TensorboardPurge)
+    ):
         return []  # learn() wraps plain functions into ConvertCallbacks: nothing to restore
     nodes = [callback]
     if isinstance(callback, EventCallback):
@@ -877,6 +906,11 @@ def resume(
         learn_arguments["log_interval"] = log_interval
     if tb_log_name is not None:
         learn_arguments["tb_log_name"] = tb_log_name
+    callbacks = [TensorboardPurge(model.num_timesteps), *(callback if isinstance(callback, list) else [callback])]
     return model.learn(
-        remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar, **learn_arguments
+        remaining,
+        callback=[c for c in callbacks if c is not None],
+        reset_num_timesteps=False,
+        progress_bar=progress_bar,
+        **learn_arguments,
     )

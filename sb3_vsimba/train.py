@@ -42,7 +42,13 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_vsimba.callbacks import VSimbaEvalCallback
-from sb3_vsimba.checkpoints import Checkpoint, ResumableCheckpointCallback, latest_checkpoint, load_checkpoint
+from sb3_vsimba.checkpoints import (
+    Checkpoint,
+    ResumableCheckpointCallback,
+    TensorboardPurge,
+    latest_checkpoint,
+    load_checkpoint,
+)
 from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
 from sb3_vsimba.hyperparams_opt import convert_vsimba_sac_params, sample_vsimba_sac_params
@@ -318,7 +324,8 @@ class VSimbaExperimentManager(ExperimentManager):
         try:
             if self.n_timesteps > model.num_timesteps:
                 remaining = self.n_timesteps - model.num_timesteps
-                model.learn(remaining, callback=self.callbacks, reset_num_timesteps=False, **kwargs)
+                callbacks = [TensorboardPurge(model.num_timesteps), *self.callbacks]
+                model.learn(remaining, callback=callbacks, reset_num_timesteps=False, **kwargs)
         except KeyboardInterrupt:
             pass  # as rl-zoo: the model is saved
         finally:

@@ -316,6 +316,34 @@ def test_a_checkpoint_restores_model_optimizers_temperature_buffer_scaler_rngs_a
     np.testing.assert_array_equal(loaded.action_space.sample(), action)
 
 
+def eval_points(tb_dir: Path) -> list[tuple[int, float]]:
+    """``eval/mean_reward`` as TensorBoard's own reader shows it (it applies purge events)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (run,) = tb_dir.iterdir()
+    events = EventAccumulator(str(run))
+    events.Reload()
+    return [(event.step, event.value) for event in events.Scalars("eval/mean_reward")]
+
+
+def test_resumed_tensorboard_run_shows_each_point_once(tmp_path):
+    total, crash = 170, 122
+    runs = {}
+    for name in ("ref", "run"):
+        model = make_model(make_env())
+        model.tensorboard_log = str(tmp_path / name / "tb")
+        stop = [StopAt(crash)] if name == "run" else []
+        model.learn(total, callback=make_callbacks(tmp_path / name) + stop)
+        runs[name] = model
+    checkpoint = latest_checkpoint(tmp_path / "run" / "checkpoints").num_timesteps
+    # The killed run logged evaluations after its last checkpoint, which the resumed run logs again.
+    assert [step for step, _ in eval_points(tmp_path / "run" / "tb") if step > checkpoint]
+    resume(tmp_path / "run" / "checkpoints", make_env(), total, callback=make_callbacks(tmp_path / "run"))
+    resumed = eval_points(tmp_path / "run" / "tb")
+    assert [step for step, _ in resumed] == list(range(EVAL_FREQ, total + 1, EVAL_FREQ))
+    assert resumed == eval_points(tmp_path / "ref" / "tb")
+
+
 def test_sb3_sac_with_observation_normalisation_resumes_bitwise(tmp_path):
     """Any off-policy SB3 model, and a VecNormalize that normalises observations (its reset updates obs_rms)."""
 

@@ -133,6 +133,14 @@ class VSimbaSAC(SAC):
     ):
         self.image_pad = image_pad
         self.compile = compile
+        if isinstance(env, str) and env.startswith("vsimba/"):
+            # SB3 would gym.make the id as it is: single frames, raw rewards, gamma 0.99.
+            warnings.warn(
+                f"VSimbaSAC got the env id {env!r}: SB3 builds it without the paper's frame stack (3) and reward "
+                "scaling, and gamma stays as passed. For the paper's recipe use `venv, gamma = "
+                f"make_vsimba_env({env!r})` and `VSimbaSAC(policy, venv, gamma=gamma)`.",
+                stacklevel=2,
+            )
         super().__init__(
             policy,
             env,

@@ -245,6 +245,13 @@ def test_bad_inputs():
         CnnPolicy(env.observation_space, env.action_space, lambda _: 1e-4, use_sde=True)
 
 
+def test_a_vsimba_env_id_warns_that_sb3_builds_it_without_the_recipe():
+    with pytest.warns(UserWarning, match=r"make_vsimba_env\('vsimba/dmc-cartpole-balance-v0'\)"):
+        model = VSimbaSAC("CnnPolicy", "vsimba/dmc-cartpole-balance-v0", buffer_size=10)
+    assert model.observation_space.shape == (3, 84, 84)  # what the warning is about: one frame, no stack
+    model.env.close()
+
+
 def test_frame_stacked_images_default_to_the_frame_dedup_buffer():
     from stable_baselines3.common.buffers import ReplayBuffer
     from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack

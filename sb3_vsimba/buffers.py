@@ -499,5 +499,5 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         if isinstance(array, th.Tensor):
             return array.to(self.device, non_blocking=array.is_pinned())
         if self.device.type == "cuda":
-            return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
+            return th.from_numpy(np.require(array, requirements="C")).pin_memory().to(self.device, non_blocking=True)
         return super().to_torch(array, copy=copy)

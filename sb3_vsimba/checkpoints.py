@@ -27,11 +27,11 @@ transition is lost (the new episodes had not started); if the wait runs out, the
 their last stored transitions marked as truncated (bootstrapped, never crossed by n-step windows).
 
 What a resumed run appends to rather than restarts: ``num_timesteps`` (the x-axis), the learning-rate schedule's
-progress, the tensorboard run (SB3's ``reset_num_timesteps=False`` continues the latest ``<tb_log_name>_<N>``
-folder) and the evaluations. Logged points between the checkpoint and the kill are logged again by the resumed
-run; tensorboard hides the killed run's copies (:class:`TensorboardPurge`, SummaryWriter's ``purge_step``).
-``Monitor`` CSV files are the env builder's business (SB3's ``Monitor`` rewrites them unless built with
-``override_existing=False``).
+progress, the tensorboard run (its own folder, recorded in the checkpoint: SB3's ``reset_num_timesteps=False``
+alone would continue the newest ``<tb_log_name>_<N>`` folder, another run's if runs share one) and the
+evaluations. Points logged between the checkpoint and the kill are logged again by the resumed run, and their
+first copies are purged (:class:`TensorboardPurge`, SummaryWriter's ``purge_step``). ``Monitor`` CSV files are
+the env builder's business (SB3's ``Monitor`` rewrites them unless built with ``override_existing=False``).
 
 Writing: into ``save_path/.tmp-checkpoint_<steps>_steps-<pid>``, every file and the folder fsync'ed, a
 ``manifest.json`` listing the files and their sizes written last, then renamed to
@@ -314,28 +314,49 @@ def _copy_atomically(source: Path, target: Path) -> None:
 
 
 class TensorboardPurge(BaseCallback):
-    """Hides the tensorboard points of the current run folder at or after ``step`` (SummaryWriter's
-    ``purge_step``): those a killed run logged after its last checkpoint, which the resumed run logs again.
-    :func:`resume` adds it; it has no state to checkpoint.
+    """Continues a resumed run's tensorboard folder without the points its killed process logged after the
+    checkpoint (SummaryWriter's ``purge_step``): the resumed run logs them again. :func:`resume` and
+    ``sb3-vsimba train --resume`` add it; it has no state to checkpoint.
 
-    :param step: the first agent step of the resumed run
+    SB3's ``reset_num_timesteps=False`` appends to the *newest* ``<tb_log_name>_<N>`` folder, which is another
+    run's when runs share ``tensorboard_log`` (rl-zoo's seeds of one env do); given the folders the checkpoint
+    recorded, the writers go back to those.
+
+    :param checkpoint_step: the ``num_timesteps`` of the checkpoint (its points stay: they were logged before it)
+    :param log_dirs: the tensorboard folders of the checkpointed run, one per tensorboard output (``None``: keep
+        the folders SB3 chose)
     """
 
-    def __init__(self, step: int) -> None:
+    def __init__(self, checkpoint_step: int, log_dirs: list[str] | None = None) -> None:
         super().__init__()
-        self.step = step
+        self.checkpoint_step = checkpoint_step
+        self.log_dirs = log_dirs
 
     def _on_training_start(self) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        for output in self.model.logger.output_formats:
-            if isinstance(output, TensorBoardOutputFormat):
-                log_dir = output.writer.get_logdir()
-                output.writer.close()
-                output.writer = SummaryWriter(log_dir=log_dir, purge_step=self.step)
+        outputs = [output for output in self.model.logger.output_formats if isinstance(output, TensorBoardOutputFormat)]
+        log_dirs = self.log_dirs if self.log_dirs is not None and len(self.log_dirs) == len(outputs) else None
+        for index, output in enumerate(outputs):
+            log_dir = output.writer.get_logdir() if log_dirs is None else log_dirs[index]
+            output.writer.close()
+            output.writer = SummaryWriter(log_dir=log_dir, purge_step=self.checkpoint_step + 1)
 
     def _on_step(self) -> bool:
         return True
+
+
+def tensorboard_dirs(model: BaseAlgorithm) -> list[str]:
+    """The folders the model's logger writes tensorboard events to."""
+    return [o.writer.get_logdir() for o in model.logger.output_formats if isinstance(o, TensorBoardOutputFormat)]
+
+
+def resume_callbacks(callback: MaybeCallback, checkpoint_step: int, log_dirs: list[str] | None) -> list[BaseCallback]:
+    """``learn()``'s callbacks for a resumed run: :class:`TensorboardPurge` first, then ``callback`` (plain
+    functions wrapped as ``learn()`` wraps them)."""
+    callbacks = callback if isinstance(callback, list) else [callback]
+    wrapped = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in callbacks if c is not None]
+    return [TensorboardPurge(checkpoint_step, log_dirs), *wrapped]
 
 
 def callback_tree(callback: MaybeCallback) -> list[BaseCallback]:
@@ -703,6 +724,7 @@ class ResumableCheckpointCallback(BaseCallback):
             "seed": self.seed,
             "total_timesteps": model._total_timesteps,
             "learn_arguments": self._learn_arguments,
+            "tensorboard_dirs": tensorboard_dirs(model),
             "callbacks": callbacks,
             "rng": rng_states(model),
         }
@@ -904,12 +926,14 @@ def resume(
     learn_arguments = {**state["learn_arguments"]}
     if log_interval is not None:
         learn_arguments["log_interval"] = log_interval
+    # A new tb_log_name asks for a new folder; otherwise the run continues its own.
+    same_name = tb_log_name is None or tb_log_name == learn_arguments.get("tb_log_name")
     if tb_log_name is not None:
         learn_arguments["tb_log_name"] = tb_log_name
-    callbacks = [TensorboardPurge(model.num_timesteps), *(callback if isinstance(callback, list) else [callback])]
+    log_dirs = state.get("tensorboard_dirs") if same_name else None
     return model.learn(
         remaining,
-        callback=[c for c in callbacks if c is not None],
+        callback=resume_callbacks(callback, model.num_timesteps, log_dirs),
         reset_num_timesteps=False,
         progress_bar=progress_bar,
         **learn_arguments,

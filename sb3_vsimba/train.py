@@ -45,9 +45,9 @@ from sb3_vsimba.callbacks import VSimbaEvalCallback
 from sb3_vsimba.checkpoints import (
     Checkpoint,
     ResumableCheckpointCallback,
-    TensorboardPurge,
     latest_checkpoint,
     load_checkpoint,
+    resume_callbacks,
 )
 from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
@@ -324,7 +324,8 @@ class VSimbaExperimentManager(ExperimentManager):
         try:
             if self.n_timesteps > model.num_timesteps:
                 remaining = self.n_timesteps - model.num_timesteps
-                callbacks = [TensorboardPurge(model.num_timesteps), *self.callbacks]
+                log_dirs = self._resume_state.get("tensorboard_dirs")
+                callbacks = resume_callbacks(self.callbacks, model.num_timesteps, log_dirs)
                 model.learn(remaining, callback=callbacks, reset_num_timesteps=False, **kwargs)
         except KeyboardInterrupt:
             pass  # as rl-zoo: the model is saved

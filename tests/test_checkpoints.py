@@ -44,6 +44,7 @@ from sb3_vsimba.checkpoints import (
     latest_checkpoint,
     load_checkpoint,
     resume,
+    tensorboard_dirs,
 )
 
 pytestmark = [
@@ -316,32 +317,57 @@ def test_a_checkpoint_restores_model_optimizers_temperature_buffer_scaler_rngs_a
     np.testing.assert_array_equal(loaded.action_space.sample(), action)
 
 
-def eval_points(tb_dir: Path) -> list[tuple[int, float]]:
-    """``eval/mean_reward`` as TensorBoard's own reader shows it (it applies purge events)."""
+def scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of a tensorboard run folder as TensorBoard's own reader shows it (it applies purge events),
+    without the wall-clock ones."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    (run,) = tb_dir.iterdir()
     events = EventAccumulator(str(run))
     events.Reload()
-    return [(event.step, event.value) for event in events.Scalars("eval/mean_reward")]
+    tags = [tag for tag in events.Tags()["scalars"] if not tag.startswith("time/fps") and tag != "time/time_elapsed"]
+    return {tag: [(event.step, event.value) for event in events.Scalars(tag)] for tag in tags}
 
 
-def test_resumed_tensorboard_run_shows_each_point_once(tmp_path):
+def tensorboard_run(
+    tmp_path: Path, folder: str, total: int, stop_at: int | None = None, seed: int = 0, tb_log_name: str = "run"
+) -> Path:
+    """A run with its checkpoints and evaluations in ``tmp_path / folder``, tensorboard in ``tmp_path / "tb"``."""
+    model = make_model(make_env())
+    model.set_random_seed(seed)
+    model.tensorboard_log = str(tmp_path / "tb")
+    stop = [StopAt(stop_at)] if stop_at is not None else []
+    model.learn(total, callback=make_callbacks(tmp_path / folder) + stop, log_interval=1, tb_log_name=tb_log_name)
+    return Path(tensorboard_dirs(model)[0])
+
+
+def test_a_resumed_run_continues_its_own_tensorboard_folder_and_shows_each_point_once(tmp_path):
     total, crash = 170, 122
-    runs = {}
-    for name in ("ref", "run"):
-        model = make_model(make_env())
-        model.tensorboard_log = str(tmp_path / name / "tb")
-        stop = [StopAt(crash)] if name == "run" else []
-        model.learn(total, callback=make_callbacks(tmp_path / name) + stop)
-        runs[name] = model
+    reference = scalars(tensorboard_run(tmp_path, "ref", total, tb_log_name="ref"))
+    killed = tensorboard_run(tmp_path, "run", total, stop_at=crash)
     checkpoint = latest_checkpoint(tmp_path / "run" / "checkpoints").num_timesteps
-    # The killed run logged evaluations after its last checkpoint, which the resumed run logs again.
-    assert [step for step, _ in eval_points(tmp_path / "run" / "tb") if step > checkpoint]
+    # Points after the checkpoint, which the resumed run logs again, and one at the checkpoint step itself.
+    logged = {step for points in scalars(killed).values() for step, _ in points}
+    assert checkpoint in logged and max(logged) > checkpoint
+    # A run started since then is the newest "run_<N>" folder, which SB3 alone would append to.
+    other = tensorboard_run(tmp_path, "other", 60, seed=7)
+    assert other != killed
+    other_before = scalars(other)
     resume(tmp_path / "run" / "checkpoints", make_env(), total, callback=make_callbacks(tmp_path / "run"))
-    resumed = eval_points(tmp_path / "run" / "tb")
-    assert [step for step, _ in resumed] == list(range(EVAL_FREQ, total + 1, EVAL_FREQ))
-    assert resumed == eval_points(tmp_path / "ref" / "tb")
+    assert scalars(killed) == reference
+    assert scalars(other) == other_before
+
+
+def test_resume_accepts_a_plain_function_callback_as_learn_does(tmp_path):
+    calls = []
+
+    def count(locals_: dict, globals_: dict) -> bool:
+        calls.append(locals_["self"].num_timesteps)
+        return True
+
+    model = make_model(make_env())
+    model.learn(120, callback=[ResumableCheckpointCallback(SAVE_FREQ, tmp_path), StopAt(100)])
+    resumed = resume(tmp_path, make_env(), 120, callback=count)
+    assert resumed.num_timesteps == 120 and calls[-1] == 120
 
 
 def test_sb3_sac_with_observation_normalisation_resumes_bitwise(tmp_path):

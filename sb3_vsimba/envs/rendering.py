@@ -68,8 +68,8 @@ def _align_pyopengl_platform(backend: str) -> None:
     ``PYOPENGL_PLATFORM=egl``; with ``MUJOCO_GL=osmesa`` MuJoCo then refuses to start. ``MUJOCO_GL``
     is the documented switch, so it wins, with a warning, as long as PyOpenGL is not loaded yet.
     """
-    platform = os.environ.get("PYOPENGL_PLATFORM")
-    if backend not in DEBIAN_PACKAGES or platform is None or platform.lower().strip() == backend:
+    platform = os.environ.get("PYOPENGL_PLATFORM", "").strip()
+    if backend not in DEBIAN_PACKAGES or not platform or platform.lower() == backend:
         return
     if "OpenGL" in sys.modules:
         return  # too late to change; check_rendering names the conflict if rendering fails
@@ -82,8 +82,8 @@ def _align_pyopengl_platform(backend: str) -> None:
 
 
 def _install_hint(backend: str) -> str:
-    platform = os.environ.get("PYOPENGL_PLATFORM")
-    if backend in DEBIAN_PACKAGES and platform is not None and platform.lower().strip() != backend:
+    platform = os.environ.get("PYOPENGL_PLATFORM", "").strip()
+    if backend in DEBIAN_PACKAGES and platform and platform.lower() != backend:
         return (
             f"PYOPENGL_PLATFORM={platform} is set and conflicts with MUJOCO_GL={backend}: unset PYOPENGL_PLATFORM "
             f"(or set it to {backend}) before Python starts."

@@ -68,7 +68,9 @@ def make_vsimba_env(
 
     :param env_id: a V-Simba id, e.g. ``"vsimba/dmc-cartpole-swingup-v0"`` (see ``sb3_vsimba.envs.PAPER_TASKS``)
     :param n_envs: number of envs
-    :param seed: env ``i`` is reset with ``seed + i`` first (and its action space seeded); ``None``: unseeded
+    :param seed: env ``i`` is reset with ``seed + i`` first (and its action space seeded); ``None``: unseeded.
+        Build an evaluation env with another seed (``sb3-vsimba train`` uses ``seed + 1000``), or it replays the
+        training envs' initial states
     :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
     :param frame_stack: frames per observation (spec: 3); 1 leaves single frames
     :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (spec: on for training;

@@ -314,13 +314,16 @@ class VSimbaCritic(UnscaledPixels, BaseModel):
 
 
 def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer]) -> dict[str, Any]:
-    """The paper's optimiser settings (spec, "Optimiser": weight decay 1e-2, betas (0.9, 0.999), eps 1e-8), plus
-    ``fused=True`` where ``optimizer_class`` offers it (AdamW does, on CPU and GPU): one kernel per step instead of
-    a loop over parameters, about 3x faster on this package's CPU benchmark and far fewer GPU kernel launches,
-    with the same numbers up to float rounding (``tests/test_fast_path.py``).
+    """The paper's optimiser settings for AdamW (spec, "Optimiser": weight decay 1e-2, betas (0.9, 0.999), eps
+    1e-8), plus ``fused=True`` where the class offers it (AdamW does, on CPU and GPU): one kernel per step instead
+    of a loop over parameters, about 3x faster on this package's CPU benchmark and far fewer GPU kernel launches,
+    with the same numbers up to float rounding (``tests/test_fast_path.py``). Any other optimiser class gets no
+    defaults, as in SB3 (the paper's settings are AdamW's; Adam's ``weight_decay`` would be an L2 penalty).
 
     :param optimizer_class: the optimiser the policy builds
     """
+    if not issubclass(optimizer_class, th.optim.AdamW):
+        return {}
     kwargs: dict[str, Any] = dict(weight_decay=1e-2, betas=(0.9, 0.999), eps=1e-8)
     if "fused" in inspect.signature(optimizer_class).parameters:
         kwargs["fused"] = True

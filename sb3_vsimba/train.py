@@ -198,6 +198,10 @@ class VSimbaExperimentManager(ExperimentManager):
         if isinstance(buffer_class, str) and "." in buffer_class:
             hyperparams["replay_buffer_class"] = get_class_by_name(buffer_class)
         hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        if self._eval_env_kwargs_args is None:
+            # rl-zoo copies env_kwargs to the eval env only when they come from --env-kwargs; from the YAML or
+            # --hyperparams they would reach the training env alone (another action repeat, shadows) at eval.
+            self.eval_env_kwargs = self.env_kwargs
         if self.is_vsimba_env:
             if self.normalize:
                 raise ValueError(

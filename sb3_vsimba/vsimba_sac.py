@@ -32,6 +32,7 @@ from sb3_vsimba.policies import (
     VSimbaPolicy,
     VSimbaQNetworks,
 )
+from sb3_vsimba.vec_env import VecReturnScaling
 
 SelfVSimbaSAC = TypeVar("SelfVSimbaSAC", bound="VSimbaSAC")
 
@@ -66,7 +67,9 @@ class VSimbaSAC(SAC):
     :param tau: Polyak coefficient of the target critic head (5e-3)
     :param gamma: discount; the paper sets it with :func:`sb3_vsimba.heuristic_discount` per suite
     :param train_freq: update the model every ``train_freq`` steps
-    :param gradient_steps: gradient steps per update (1: update-to-data ratio 1)
+    :param gradient_steps: gradient steps per update; -1 (SB3's "as many as agent steps collected", the default)
+        gives one update per agent step for any number of envs, the paper's update-to-data ratio 1 (a positive
+        value counts per vectorised step: with ``n`` envs, 1 would give a ratio of ``1 / n``)
     :param action_noise: optional exploration noise
     :param replay_buffer_class: replay buffer class (SB3's choice when ``None``)
     :param replay_buffer_kwargs: its keyword arguments
@@ -112,7 +115,7 @@ class VSimbaSAC(SAC):
         tau: float = 5e-3,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gradient_steps: int = -1,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -174,6 +177,14 @@ class VSimbaSAC(SAC):
     def _setup_model(self) -> None:
         if self.target_entropy == "auto":
             self.target_entropy = -0.5 * float(np.prod(self.action_space.shape))
+        scaling = self._vec_normalize_env
+        if isinstance(scaling, VecReturnScaling) and not np.isclose(scaling.gamma, self.gamma):
+            warnings.warn(
+                f"VSimbaSAC(gamma={self.gamma}) but the env's VecReturnScaling discounts returns with "
+                f"gamma={scaling.gamma} (the paper uses one discount for both, heuristic_discount of the episode "
+                "length): pass `gamma=gamma` from `venv, gamma = make_vsimba_env(...)`.",
+                stacklevel=3,
+            )
         if isinstance(self.observation_space, spaces.Dict) and self.replay_buffer_class is None and self.n_steps > 1:
             warnings.warn(
                 f"SB3 has no n-step replay buffer for Dict observations: using 1-step returns instead of "
@@ -357,7 +368,7 @@ class VSimbaSAC(SAC):
                 next_features = self.critic.extract_features(self._augment(data.next_observations), encoder)
 
             # 1. Actor, on detached features; only the actor's weights get gradients.
-            alpha = self._ent_coef()
+            alpha = actor_alpha = self._ent_coef()
             actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
             q_pi = q_networks.q_values(features.detach(), actions_pi).min(dim=0).values
             actor_loss = (alpha * log_prob - q_pi).mean()
@@ -390,7 +401,7 @@ class VSimbaSAC(SAC):
 
             logs["actor_loss"].append(actor_loss.detach())
             logs["critic_loss"].append(critic_loss.detach())
-            logs["ent_coef"].append(alpha.reshape(()))
+            logs["ent_coef"].append(actor_alpha.reshape(()))  # as SB3: the value the actor loss used
             logs["entropy"].append(entropy)
             logs["q_mean"].append(q_pi.detach().mean())
 

@@ -234,7 +234,7 @@ def test_resumed_run_is_bitwise_the_uninterrupted_run(tmp_path, n_envs, episode_
         tmp_path / "run", total, resumed=True, n_envs=n_envs, episode_end_wait=episode_end_wait
     )
     assert resumed.num_timesteps == reference.num_timesteps == total
-    assert resumed._n_updates == reference._n_updates == (total - 30) // n_envs
+    assert resumed._n_updates == reference._n_updates == total - 30  # one update per agent step
     assert_same(snapshot(resumed), snapshot(reference))
     # Evaluations: the same ones, none lost or repeated, in the callback and in the files.
     assert resumed_callbacks[0].evaluations_timesteps == list(range(EVAL_FREQ, total + 1, EVAL_FREQ))

@@ -157,6 +157,19 @@ def test_reward_scaling_and_stored_frames_under_the_cli(monkeypatch, tmp_path, b
     np.testing.assert_array_equal(batch.observations.numpy(), stored[indices])
 
 
+def test_env_kwargs_from_the_hyperparams_reach_the_eval_env(monkeypatch, tmp_path):
+    from sb3_vsimba.callbacks import VSimbaEvalCallback, detect_action_repeat
+
+    argv = ["--env", ENV_ID, "-f", str(tmp_path), "--eval-freq", "100", "-n", "10", "--eval-episodes", "1"]
+    hyperparams = ["--hyperparams", "buffer_size:100", f"env_kwargs:dict(action_repeat={REPEAT},shadows=False)"]
+    manager, model = build(monkeypatch, [*argv, *hyperparams])
+    (evaluation,) = [c for c in manager.callbacks if isinstance(c, VSimbaEvalCallback)]
+    for venv in (model.get_env(), evaluation.eval_env):
+        assert detect_action_repeat(venv) == REPEAT
+        assert venv.unwrapped.envs[0].unwrapped._env.physics.model.vis.quality.shadowsize == 0
+    evaluation.eval_env.close()
+
+
 def test_rl_zoo_own_order_would_store_single_frames(monkeypatch, tmp_path):
     # Why the V-Simba manager builds the env itself: rl-zoo's `normalize` + `frame_stack` puts VecNormalize below
     # VecFrameStack, and SB3 stores the VecNormalize's original observation, a single frame.

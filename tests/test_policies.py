@@ -41,6 +41,14 @@ def test_one_encoder_trained_by_the_critic_only():
     assert isinstance(opt, th.optim.AdamW) and opt.defaults["weight_decay"] == 1e-2 and opt.defaults["eps"] == 1e-8
 
 
+def test_other_optimizers_get_their_own_defaults_as_in_sb3():
+    sgd = make_policy(2, shape=(4,), cls=MlpPolicy, optimizer_class=th.optim.SGD)
+    assert isinstance(sgd.critic.optimizer, th.optim.SGD)  # no AdamW keyword (betas, eps) forced on it
+    adam = make_policy(2, shape=(4,), cls=MlpPolicy, optimizer_class=th.optim.Adam)
+    assert adam.actor.optimizer.defaults["weight_decay"] == 0  # Adam's, not the paper's decoupled AdamW decay
+    assert adam.actor.optimizer.defaults == th.optim.Adam([th.zeros(1, requires_grad=True)], lr=1e-4).defaults
+
+
 def test_gradient_routing():
     th.manual_seed(0)
     policy = make_policy(shape=(9, 32, 32))

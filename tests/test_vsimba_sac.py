@@ -25,7 +25,7 @@ def test_paper_defaults():
     assert defaults["learning_rate"] == 1e-4 and defaults["batch_size"] == 256
     assert defaults["buffer_size"] == 1_000_000 and defaults["tau"] == 5e-3
     assert defaults["n_steps"] == 3 and defaults["learning_starts"] == 5_000
-    assert defaults["train_freq"] == 1 and defaults["gradient_steps"] == 1
+    assert defaults["train_freq"] == 1 and defaults["gradient_steps"] == -1
     model = small_model(RandomImageEnv(action_dim=6))
     assert model.target_entropy == -3.0
     assert math.isclose(model.log_ent_coef.item(), math.log(0.01), rel_tol=1e-6)
@@ -250,6 +250,21 @@ def test_a_vsimba_env_id_warns_that_sb3_builds_it_without_the_recipe():
         model = VSimbaSAC("CnnPolicy", "vsimba/dmc-cartpole-balance-v0", buffer_size=10)
     assert model.observation_space.shape == (3, 84, 84)  # what the warning is about: one frame, no stack
     model.env.close()
+
+
+def test_a_discount_other_than_the_reward_scalings_warns():
+    import warnings
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_vsimba.vec_env import VecReturnScaling
+
+    venv = VecReturnScaling(DummyVecEnv([RandomImageEnv]), gamma=0.95)
+    with pytest.warns(UserWarning, match=r"gamma=0.99\) but the env's VecReturnScaling .* gamma=0.95"):
+        VSimbaSAC("CnnPolicy", venv, buffer_size=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        VSimbaSAC("CnnPolicy", venv, buffer_size=10, gamma=0.95)
 
 
 def test_frame_stacked_images_default_to_the_frame_dedup_buffer():

@@ -53,7 +53,7 @@ def test_vsimba_values_are_the_papers():
     assert entry["frame_stack"] == 3 and entry["reward_scaling"] is True
     assert entry["learning_rate"] == 1e-4 and entry["batch_size"] == 256 and entry["buffer_size"] == 1_000_000
     assert entry["learning_starts"] == 5000 and entry["tau"] == 5e-3 and entry["n_steps"] == 3
-    assert entry["train_freq"] == 1 and entry["gradient_steps"] == 1 and entry["ent_coef"] == "auto_0.01"
+    assert entry["train_freq"] == 1 and entry["gradient_steps"] == -1 and entry["ent_coef"] == "auto_0.01"
     assert "gamma" not in entry  # the suite's heuristic, filled in by the experiment manager
     # ... and they agree with VSimbaSAC's own defaults.
     defaults = inspect.signature(VSimbaSAC).parameters

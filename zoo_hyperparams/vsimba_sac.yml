@@ -19,7 +19,7 @@ vsimba/dmc-acrobot-swingup-v0: &vsimba
   batch_size: 256
   learning_starts: 5000       # agent steps of uniform random actions
   train_freq: 1
-  gradient_steps: 1           # update-to-data ratio 1
+  gradient_steps: -1          # one update per agent step for any n_envs: update-to-data ratio 1
   tau: 0.005
   n_steps: 3                  # 3-step returns
   ent_coef: auto_0.01         # learned temperature, initial 0.01; target entropy -|A| / 2

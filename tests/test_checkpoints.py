@@ -92,7 +92,14 @@ def make_env(n_envs: int = 1, seed: int | None = None) -> VecEnv:
 
 def make_model(env: VecEnv) -> VSimbaSAC:
     return VSimbaSAC(
-        "CnnPolicy", env, buffer_size=400, learning_starts=30, batch_size=8, seed=0, policy_kwargs=TINY_POLICY
+        "CnnPolicy",
+        env,
+        buffer_size=400,
+        learning_starts=30,
+        batch_size=8,
+        gamma=0.9,  # make_env's reward-scaling discount
+        seed=0,
+        policy_kwargs=TINY_POLICY,
     )
 
 

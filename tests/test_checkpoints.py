@@ -48,6 +48,7 @@ from sb3_vsimba.checkpoints import (
 )
 
 pytestmark = [
+    pytest.mark.usefixtures("one_torch_thread"),
     pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short"),
     pytest.mark.filterwarnings("ignore:The run had callbacks"),  # the crash-simulating callback is not resumed
 ]
@@ -215,15 +216,6 @@ def train_run(
 def evaluations(run_dir: Path) -> dict[str, np.ndarray]:
     with np.load(run_dir / "eval" / "evaluations.npz") as data:
         return dict(data)
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """CPU reductions in a fixed order, as in the subprocess runs."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("n_envs, episode_end_wait", [(1, 1000), (2, 0)], ids=["episode-ends", "cut-episodes"])

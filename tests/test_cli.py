@@ -35,13 +35,7 @@ EPISODE = 1000 // REPEAT  # agent steps per episode
 GAMMA = 1 - 5 / EPISODE  # the heuristic discount for 125 agent steps
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # On a busy 2-core machine two torch threads contend badly (a 4096 x 1024 orthogonal init takes 10x longer).
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class _Stop(Exception):

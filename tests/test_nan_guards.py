@@ -19,7 +19,10 @@ from test_checkpoints import NoisyFrames, make_env, make_model
 from sb3_vsimba import VecPaddedFrameStack, VecReturnScaling, make_vsimba_env
 from sb3_vsimba.checkpoints import TMP_PREFIX, ResumableCheckpointCallback, check_finite, find_checkpoints, resume
 
-pytestmark = pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short")
+pytestmark = [
+    pytest.mark.usefixtures("one_torch_thread"),
+    pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short"),
+]
 
 
 class RewardAt(gym.Wrapper):
@@ -78,14 +81,6 @@ def assert_kept(callback: RecordingCheckpoints, folder: Path, newest: int) -> No
     assert not list(folder.glob(f"{TMP_PREFIX}*"))
     for checkpoint in on_disk:
         assert digest(checkpoint.path) == callback.written[checkpoint.path.name]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def test_check_nan_names_a_nan_reward_or_action_before_the_scaler_sees_it():

@@ -338,8 +338,14 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
             )
         return stacks
 
-    def _check_step(self, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: list[dict]) -> None:
-        """Refuse a transition's action, reward, done or infos before ``add`` stores anything of it."""
+    def _check_step(
+        self, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: list[dict]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Refuse a transition's action, reward, done or infos before ``add`` stores anything of it.
+
+        :return: action, reward, done and the truncation flags converted to the storage dtypes (a conversion that
+            fails, e.g. of strings, fails here, before any write)
+        """
         if np.size(action) != self.n_envs * self.action_dim:
             raise ValueError(
                 f"action has shape {np.shape(action)}, expected (n_envs, action_dim) = {(self.n_envs, self.action_dim)}"
@@ -356,6 +362,22 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
                 f"The reward {np.asarray(reward)[overflows][0]} overflows the buffer's {self.rewards.dtype} storage: "
                 "rescale the env's rewards."
             )
+        if not all(isinstance(info, dict) for info in infos):
+            raise ValueError(f"infos must be one dict per env, got {[type(info).__name__ for info in infos]}")
+        truncated = [info.get("TimeLimit.truncated", False) for info in infos] if self.handle_timeout_termination else 0
+        converted = []
+        for name, value, storage in (
+            ("action", action, self.actions),
+            ("reward", reward, self.rewards),
+            ("done", done, self.dones),
+            ("infos' TimeLimit.truncated", truncated, self.timeouts),
+        ):
+            try:
+                converted.append(np.asarray(value, dtype=storage.dtype))
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"{name} cannot be stored as {storage.dtype} ({error}); got {value!r}") from error
+        action, reward, done, truncated = converted
+        return action.reshape((self.n_envs, self.action_dim)), reward, done, np.broadcast_to(truncated, (self.n_envs,))
 
     def add(
         self,
@@ -368,14 +390,16 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
     ) -> None:
         obs = self._as_stacks(obs, "obs")
         next_obs = self._as_stacks(next_obs, "next_obs")
-        self._check_step(action, reward, done, infos)
+        action, reward, done, truncated = self._check_step(action, reward, done, infos)
         obs_frames, next_frames = self._split(obs), self._split(next_obs)
         shifted = (obs_frames[:, 1:] == next_frames[:, :-1]).reshape(self.n_envs, -1).all(axis=1)
         if not shifted.all():
             raise ValueError(
                 f"next_obs of env {np.flatnonzero(~shifted)[0]} is not obs shifted by one frame: these are not "
                 f"stacks of n_stack={self.n_stack} frames on the {'first' if self.channels_first else 'last'} "
-                "axis. Pass the n_stack and channels_order of the frame stacker (as in VecFrameStack)."
+                "axis. Pass the n_stack and channels_order of the frame stacker (as in VecFrameStack). A "
+                "VecNormalize that normalises observations (norm_obs=True) also breaks the frames; use "
+                "norm_obs=False (the policy scales pixels itself)."
             )
 
         step = self._n_added
@@ -392,15 +416,14 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         self.frames[step % self._ring_rows] = _values(self.frames, next_frames[:, -1])
         self.episode_pos[self.pos] = episode_pos
         self.start_ids[self.pos] = start_ids
-        self.actions[self.pos] = np.asarray(action).reshape((self.n_envs, self.action_dim))
-        self.rewards[self.pos] = np.asarray(reward)
-        self.dones[self.pos] = np.asarray(done)
+        self.actions[self.pos] = action
+        self.rewards[self.pos] = reward
+        self.dones[self.pos] = done
         # Always written: a slot may hold an episode cut by a reset (above) from its previous pass.
-        truncated = [info.get("TimeLimit.truncated", False) for info in infos] if self.handle_timeout_termination else 0
         self.timeouts[self.pos] = truncated
 
         self._last_next_obs[...] = next_obs
-        self._episode_open = ~np.asarray(done, dtype=bool).reshape(self.n_envs)
+        self._episode_open = ~done.astype(bool)
         self._n_added += 1
         self.pos += 1
         if self.pos == self.buffer_size:

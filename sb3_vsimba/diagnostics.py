@@ -36,8 +36,8 @@ good to about +-50%; one unit took 1.8 to 4.3 s there):
   budget ``1 + 5 * max_iter`` units. Memory: ``max_iter`` Lanczos vectors of the parameter size
   (20 x 4.77M float32 = 0.38 GB) plus the double-backward graph.
 - ``collect_activations`` + ``dormant_ratio`` for the encoder and critic groups: 1.0 to 1.3 units (two
-  no-grad forwards with hooks and copies; timed on the ``nn.Linear`` outputs, as the blocks measured
-  call ``F.relu``).
+  no-grad forwards with hooks and copies; timed on the ``nn.Linear`` outputs of an earlier version of the
+  blocks, which called ``F.relu``; they now use ``nn.ReLU`` modules, whose outputs are recorded).
 - ``feature_diversity``, ``effective_feature_norm``, ``effective_param_norm``, ``effective_grad_norm``
   together: under 0.1 unit.
 

@@ -24,10 +24,11 @@ paper's rate (every 10,000 updates) that is about 0.2% of training.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -46,7 +47,7 @@ from sb3_vsimba.diagnostics import (
     sharpness,
 )
 from sb3_vsimba.policies import VSimbaPolicy
-from sb3_vsimba.torch_layers import VSimbaConvBlock
+from sb3_vsimba.torch_layers import VSimbaConvBlock, VSimbaEncoder
 
 if TYPE_CHECKING:
     from sb3_vsimba.vsimba_sac import VSimbaSAC
@@ -111,6 +112,24 @@ def _record(
     return layers, result
 
 
+@contextlib.contextmanager
+def _whole_batches(module: nn.Module) -> Iterator[None]:
+    """No CPU batch chunks in the V-Simba encoders of ``module``: each layer's activations are recorded once, over
+    the whole batch, so that a unit's dormancy score is normalised over the batch (appendix A), as on a GPU."""
+    encoders = [m for m in module.modules() if isinstance(m, VSimbaEncoder)]
+    saved = [m.__dict__.get("cpu_chunk_bytes") for m in encoders]
+    for encoder in encoders:
+        encoder.cpu_chunk_bytes = 0
+    try:
+        yield
+    finally:
+        for encoder, value in zip(encoders, saved, strict=True):
+            if value is None:
+                del encoder.cpu_chunk_bytes
+            else:
+                encoder.cpu_chunk_bytes = value
+
+
 def compute_diagnostics(
     model: VSimbaSAC,
     data: ReplayBufferSamples,
@@ -160,7 +179,8 @@ def compute_diagnostics(
     next_observations = model._augment(data.next_observations)
     results: dict[str, float] = {}
 
-    encoder_layers, features = _record(encoder, lambda: critic.extract_features(observations, encoder))
+    with _whole_batches(encoder):
+        encoder_layers, features = _record(encoder, lambda: critic.extract_features(observations, encoder))
     actor_layers, _ = _record(actor, lambda: actor.dist_params(features)[0], exclude=[encoder])
     critic_layers, _ = _record(q_networks, lambda: q_networks(features, data.actions))
     for group, layers in (("encoder", encoder_layers), ("actor", actor_layers), ("critic", critic_layers)):

@@ -182,6 +182,20 @@ def test_compute_diagnostics_against_the_metric_functions(policy, kwargs, encode
     assert results["sharpness_converged"] == float(not caught)
 
 
+def test_encoder_dormancy_is_scored_over_the_whole_batch_despite_cpu_chunks():
+    model = filled_model("CnnPolicy", image_pad=0, policy_kwargs=SMALL_VSIMBA)
+    encoder = model.policy.encoder
+    data = model.replay_buffer.sample(16)
+    chunked = collect_activations(encoder, lambda: encoder(data.observations))
+    encoder.cpu_chunk_bytes = 3 * encoder._largest_map * 4  # 3 samples per chunk: 6 calls of each layer
+    assert len(collect_activations(encoder, lambda: encoder(data.observations))) == 6 * len(chunked)
+    results = compute_diagnostics(model, data)
+    assert encoder.cpu_chunk_bytes == 3 * encoder._largest_map * 4  # restored
+    del encoder.cpu_chunk_bytes
+    assert encoder._chunk_size(data.observations) >= 16  # the default: one chunk for this small batch
+    assert results["dormant_ratio/encoder"] == dormant_ratio(chunked, unit_dim=-1)
+
+
 def test_measure_touches_no_grad_parameter_rng_or_buffer():
     model = filled_model()
     callback = DiagnosticsCallback(batch_size=16)

@@ -252,6 +252,9 @@ def corruptions(transition: tuple, rng: np.random.Generator) -> list[tuple[str, 
         ("reward overflows float32", (obs, next_obs, action, np.full(n_envs, 1e39), done, infos)),
         ("done shape", (obs, next_obs, action, reward, np.append(done, True), infos)),
         ("infos length", (obs, next_obs, action, reward, done, [*infos, {}])),
+        ("infos not dicts", (obs, next_obs, action, reward, done, [None] * n_envs)),
+        ("action strings", (obs, next_obs, np.full(action.shape, "a"), reward, done, infos)),
+        ("done strings", (obs, next_obs, action, reward, np.full(done.shape, "yes"), infos)),
     ]
 
 
@@ -263,7 +266,7 @@ def corruptions(transition: tuple, rng: np.random.Generator) -> list[tuple[str, 
     n_steps=st.integers(1, 4),
     capacity=st.integers(1, 12),
     steps=st.integers(0, 30),
-    hostile=st.lists(st.integers(0, 8), max_size=6),
+    hostile=st.lists(st.integers(0, 11), max_size=6),
     seed=st.integers(0, 2**16),
 )
 def test_buffer_matches_the_nstep_reference_and_refused_inputs_change_nothing(

@@ -124,6 +124,7 @@ def test_train_step_matches_reference(policy_kwargs):
     ref_policy = copy.deepcopy(model.policy)
     initial = copy.deepcopy(model.policy.state_dict())
     ref_alpha = model.log_ent_coef.detach().clone().requires_grad_(True)
+    alpha_before = ref_alpha.exp().item()
     th.manual_seed(123)
     model.train(gradient_steps=1, batch_size=8)
     th.manual_seed(123)
@@ -142,6 +143,9 @@ def test_train_step_matches_reference(policy_kwargs):
     assert model.log_ent_coef.item() != math.log(0.01)
     for key in ("train/actor_loss", "train/critic_loss", "train/ent_coef", "train/entropy", "train/q_mean"):
         assert key in model.logger.name_to_value
+    # As SB3 logs it: the temperature the actor loss used, before this step's temperature update.
+    assert model.logger.name_to_value["train/ent_coef"] == pytest.approx(alpha_before, rel=1e-6)
+    assert model.log_ent_coef.exp().item() != pytest.approx(alpha_before, rel=1e-6)
 
 
 def test_encoder_moves_only_through_critic():

@@ -24,7 +24,7 @@ FRAME = (3, 84, 84)
 N_STACK = 3
 ACTION_DIM = 6
 PAPER_TRANSITIONS = 500_000  # 1M env steps with action repeat 2
-# Agent steps per episode and frame-stack padding of the paper's suites (spec "Environments").
+# Agent steps per episode and frame-stack padding of the paper's suites (docs/recipe.md, Environment pipeline).
 SCENARIOS = {
     "dmc": ("DMC: 500 steps, reset pad", 500, "reset"),
     "metaworld": ("MW: 250 steps, zero pad", 250, "zeros"),

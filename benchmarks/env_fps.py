@@ -3,7 +3,7 @@ Environment steps per second of the pixel tasks, per suite (issue 8).
 
 Each configuration is the training stack of ``make_vsimba_env`` (84x84 frames, action repeat 2, frame stack 3,
 reward scaling), stepped with uniform random actions after a warm-up: one env in this process (``DummyVecEnv``)
-and two ``SubprocVecEnv`` workers, with shadows on (the spec's images) and off. Throughput counts every env:
+and two ``SubprocVecEnv`` workers, with shadows on (the default images) and off. Throughput counts every env:
 agent steps/s, and simulator steps/s = action repeat x agent steps/s. The machine's load average is printed,
 since on a shared CPU it moves the figures more than anything measured here.
 

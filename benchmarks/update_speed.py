@@ -105,7 +105,7 @@ def sb3_update(
 
 class BareVSimbaUpdate:
     """
-    V-Simba's update (spec "Who trains what", "Losses", "Optimiser") as a plain PyTorch loop over the package's
+    V-Simba's update (docs/recipe.md, Who trains what, Losses, Optimiser) as a plain PyTorch loop over the package's
     network modules, with none of SB3's classes: the actor's squashed Gaussian is written out, the batch comes from
     tensors already on the device.
 

@@ -1,4 +1,4 @@
-"""Random-shift image augmentation (DrQ; paper, section 3.2; spec, "Data")."""
+"""Random-shift image augmentation (DrQ; paper, section 3.2; docs/recipe.md, Augmentation)."""
 
 from __future__ import annotations
 

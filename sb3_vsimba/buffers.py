@@ -1,4 +1,4 @@
-"""Replay memory that keeps each frame of frame-stacked observations once (spec "Replay memory", issue 3).
+"""Replay memory that keeps each frame of frame-stacked observations once (docs/recipe.md, Replay memory; issue 3).
 
 SB3's ``ReplayBuffer`` stores every stacked observation twice (``obs`` and ``next_obs``): 500k transitions
 of ``(9, 84, 84)`` uint8 take 63.5 GB, and its ``optimize_memory_usage`` cannot be combined with timeout
@@ -7,26 +7,75 @@ newest frame of ``next_obs``) plus the frames of each episode's first observatio
 at sample time.
 """
 
+import copy
+import logging
 import math
 import warnings
 from collections import deque
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import psutil
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import BaseBuffer, NStepReplayBuffer
+from stable_baselines3.common.buffers import BaseBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 Storage = np.ndarray | th.Tensor
 
+logger = logging.getLogger(__name__)
+
+#: ``storage_device="auto"`` keeps the frames on the GPU only if this much device memory stays free beside them (for
+#: the networks, activations and batches): the larger of these bytes and this fraction of the device's memory.
+AUTO_MARGIN_BYTES = 2 * 1024**3
+AUTO_MARGIN_FRACTION = 0.1
+#: Size of the host chunks in which a device-stored frame store is copied into a pickle.
+PICKLE_CHUNK_BYTES = 64 * 1024**2
+
+
+class InsufficientMemoryError(MemoryError):
+    """The replay buffer at full capacity would not fit in the available memory (checked before allocating)."""
+
+
+def _start_capacity(rows: int, n_envs: int, n_stack: int) -> int:
+    """Episode-start frames reserved: enough for episodes of >= 100 transitions (one stored frame each)."""
+    return math.ceil(rows * n_envs / 100) + n_envs * n_stack
+
+
+def estimate_memory(
+    buffer_size: int,
+    frame_shape: tuple[int, ...],
+    action_dim: int,
+    n_envs: int = 1,
+    n_stack: int = 3,
+    dtype: np.dtype | type = np.uint8,
+    action_dtype: np.dtype | type = np.float32,
+) -> tuple[int, int]:
+    """Bytes a :class:`FrameStackReplayBuffer` holds at full capacity, as it checks before allocating.
+
+    :param buffer_size: transitions of all envs together (the buffer's ``buffer_size``)
+    :param frame_shape: shape of one frame, e.g. ``(3, 84, 84)``
+    :param action_dim: size of an action
+    :param n_envs: parallel envs
+    :param n_stack: frames per stacked observation
+    :param dtype: dtype of the frames
+    :param action_dtype: dtype of the stored actions
+    :return: bytes of the frames (on the storage device) and of the other arrays (host RAM)
+    """
+    rows = max(buffer_size // n_envs, 1)
+    frame_bytes = math.prod(frame_shape) * np.dtype(dtype).itemsize
+    frames = ((rows + n_stack) * n_envs + _start_capacity(rows, n_envs, n_stack)) * frame_bytes
+    # action, float32 reward/done/timeout, uint8 episode_pos, int64 start_ids; the last stacked next_obs per env
+    per_slot = action_dim * np.dtype(action_dtype).itemsize + 3 * 4 + 1 + 8 * n_stack
+    host = rows * n_envs * per_slot + n_envs * (n_stack * frame_bytes + 1)
+    return frames, host
+
 
 def _allocate(shape: tuple[int, ...], dtype: np.dtype, device: th.device | None) -> Storage:
-    """
-    Zero-filled storage: a NumPy array (``device=None``) or a tensor on ``device``.
+    """Zero-filled storage: a NumPy array (``device=None``) or a tensor on ``device``.
 
     ``np.zeros`` maps untouched pages lazily, so host memory is only used as the buffer fills; a CPU tensor
     shares such an array instead of zero-filling (and touching) every page as ``th.zeros`` would.
@@ -46,7 +95,7 @@ def _indices(storage: Storage, *indices: np.ndarray) -> tuple[np.ndarray | th.Te
 
 
 def _take(storage: Storage, rows: np.ndarray) -> Storage:
-    """``storage[rows]`` for 1-D ``rows``; ``index_select`` is several times faster than tensor fancy indexing."""
+    """``storage[rows]`` for 1-D ``rows``; tensors use ``index_select``, a cheaper kernel than advanced indexing."""
     if isinstance(storage, th.Tensor):
         return storage.index_select(0, th.as_tensor(rows, device=storage.device))
     return storage[rows]
@@ -59,9 +108,142 @@ def _values(storage: Storage, values: np.ndarray) -> np.ndarray | th.Tensor:
     return values
 
 
-class EpisodeStartFrames:
+def _numpy_dtype(storage: Storage) -> np.dtype:
+    if isinstance(storage, th.Tensor):
+        return th.empty(0, dtype=storage.dtype).numpy().dtype
+    return storage.dtype
+
+
+def _nbytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    return math.prod(shape) * np.dtype(dtype).itemsize
+
+
+class PickledFrames:
+    """A frame store as it comes out of a pickle: flat NumPy chunks, whatever device held the frames when pickled,
+    put in place by :meth:`place` (from :meth:`FrameStackReplayBuffer.__setstate__`).
+
+    :param shape: Shape of the frame store
+    :param dtype: NumPy dtype string of the frames
     """
-    The frames of each episode's first observation, in a FIFO ring addressed by absolute ids.
+
+    def __init__(self, shape: tuple[int, ...], dtype: str) -> None:
+        self.shape = tuple(shape)
+        self.dtype = np.dtype(dtype)
+        self.chunks: list[np.ndarray] = []
+
+    # The unpickler (and copy.deepcopy) hands over the chunks streamed by FramesToPickle through these.
+    def append(self, chunk: np.ndarray) -> None:
+        self.chunks.append(chunk)
+
+    def extend(self, chunks: list[np.ndarray]) -> None:
+        self.chunks.extend(chunks)
+
+    def place(self, device: th.device | None) -> Storage:
+        """The frames as NumPy storage (``device=None``) or a tensor on ``device``, releasing the chunks.
+
+        A single host chunk becomes the storage without a copy (a host-stored buffer is pickled as one chunk, and
+        a protocol-5 pickle loads it as a writable array); several chunks are copied one at a time into storage
+        allocated on ``device``, so a GPU never holds a second copy.
+
+        :param device: ``None`` for NumPy storage, else the torch device of the storage
+        :return: the frame storage
+        """
+        chunks, self.chunks = self.chunks, []
+        if sum(chunk.size for chunk in chunks) != math.prod(self.shape):
+            raise ValueError(
+                f"Corrupt pickled frame store: chunks of {[c.size for c in chunks]} values for {self.shape}"
+            )
+        if len(chunks) == 1 and (device is None or device.type == "cpu"):
+            frames = chunks[0] if chunks[0].flags.writeable else chunks[0].copy()
+            frames = frames.astype(self.dtype, copy=False).reshape(self.shape)
+            return frames if device is None else th.from_numpy(frames)
+        storage = _allocate(self.shape, self.dtype, device)
+        flat = storage.reshape(-1)
+        start = 0
+        while chunks:
+            chunk = chunks.pop(0)
+            flat[start : start + chunk.size] = _values(flat, chunk)
+            start += chunk.size
+        return storage
+
+
+class FramesToPickle:
+    """Stand-in for a frame store in a buffer's pickled state: it pickles as :class:`PickledFrames`, its data streamed
+    into the pickle rather than copied beside the store.
+
+    Host storage (a NumPy array or a CPU tensor) goes as one NumPy view of itself, which pickle protocol 5 (SB3's
+    ``save_to_pkl`` uses the highest) writes straight from the store's memory: no copy. Device storage goes in
+    host chunks of :data:`PICKLE_CHUNK_BYTES`, each copied when the pickler reaches it: one host copy of the frames
+    while pickling (torch's own tensor pickling holds two, the host tensor and its serialised bytes). The unpickler
+    keeps the loaded chunks until it returns: loading a device-stored pickle holds one host copy for that time.
+
+    :param storage: The frame store
+    """
+
+    def __init__(self, storage: Storage) -> None:
+        self.storage = storage
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        args = (tuple(self.storage.shape), _numpy_dtype(self.storage).str)
+        return PickledFrames, args, None, self._chunks()
+
+    def _chunks(self) -> Iterator[np.ndarray]:
+        storage = self.storage
+        if isinstance(storage, np.ndarray):
+            yield np.ascontiguousarray(storage).reshape(-1)
+        elif storage.device.type == "cpu":
+            yield storage.contiguous().numpy().reshape(-1)
+        else:
+            yield from self._staged_chunks(max(1, PICKLE_CHUNK_BYTES // storage.element_size()))
+
+    def _staged_chunks(self, chunk_size: int) -> Iterator[np.ndarray]:
+        """The tensor's values in flat host chunks of ``chunk_size``, each copied when the pickler asks for it.
+
+        The pickler's memo keeps every pickled chunk alive until it returns, so a device store costs one host copy
+        of the frames while it is pickled; reusing one staging chunk would be smaller but is only correct while the
+        pickler writes each chunk before it asks for the next, which CPython's C pickler does not (it reads one ahead).
+        """
+        assert isinstance(self.storage, th.Tensor)
+        flat = self.storage.reshape(-1)
+        for start in range(0, flat.numel(), chunk_size):
+            yield flat[start : start + chunk_size].cpu().numpy()
+
+
+def auto_storage_device(device: th.device, frames_bytes: int) -> th.device | None:
+    """What ``storage_device="auto"`` picks: ``device`` if it is a CUDA device and ``frames_bytes`` fit in its free
+    memory with the margin of :data:`AUTO_MARGIN_BYTES` / :data:`AUTO_MARGIN_FRACTION`, else ``None`` (host NumPy
+    storage). The choice is logged (``logging`` at INFO level, logger ``sb3_vsimba.buffers``) with the sizes.
+
+    :param device: The device batches are sampled for
+    :param frames_bytes: Bytes of the frame store at full capacity
+    :return: the storage device, or ``None`` for host NumPy storage
+    """
+    if device.type != "cuda" or not th.cuda.is_available():
+        reason = "CUDA is not available" if device.type == "cuda" else f"batches are sampled for {device}"
+        logger.info(
+            "FrameStackReplayBuffer(storage_device='auto'): the frames (%.2f GB at full capacity) go to host "
+            "memory: %s.",
+            frames_bytes / 1e9,
+            reason,
+        )
+        return None
+    free, total = th.cuda.mem_get_info(device)
+    margin = max(AUTO_MARGIN_BYTES, int(AUTO_MARGIN_FRACTION * total))
+    fits = frames_bytes + margin <= free
+    logger.info(
+        "FrameStackReplayBuffer(storage_device='auto'): the frames (%.2f GB at full capacity) go to %s: %.2f GB of "
+        "%s are free, %.2f GB are kept free beside the frames.",
+        frames_bytes / 1e9,
+        device if fits else "host memory",
+        free / 1e9,
+        device,
+        margin / 1e9,
+    )
+    return device if fits else None
+
+
+class EpisodeStartFrames:
+    """The frames of each episode's first observation, in a FIFO ring addressed by absolute ids.
 
     The first observation of an episode is the only one whose frames are not the newest frame of some
     transition's ``next_obs``: it holds the reset frame and whatever padding the frame stacker used (zeros for
@@ -91,8 +273,7 @@ class EpisodeStartFrames:
         return self.frames.shape[0]
 
     def push(self, frames: np.ndarray, expires_at: int) -> int:
-        """
-        Store ``frames`` (``(k, *frame_shape)``, ``k >= 1``).
+        """Store ``frames`` (``(k, *frame_shape)``, ``k >= 1``).
 
         :param frames: The frames to store
         :param expires_at: The add step from which no transition in the buffer refers to them
@@ -109,12 +290,19 @@ class EpisodeStartFrames:
         return first
 
     def expire(self, step: int) -> None:
-        """Release the frames of the episodes that no transition refers to from add step ``step`` on."""
+        """Release the frames of the episodes that no transition refers to from add step ``step`` on.
+
+        :param step: the add step from which on the released episodes' frames are no longer referred to
+        """
         while self._expiry and self._expiry[0][0] <= step:
             self.tail = self._expiry.popleft()[1]
 
     def gather(self, ids: np.ndarray) -> Storage:
-        """The frames with the given ids; id ``-1`` stands for an all-zero frame."""
+        """The frames with the given ids; id ``-1`` stands for an all-zero frame.
+
+        :param ids: frame ids
+        :return: the frames, one per id
+        """
         frames = _take(self.frames, ids % self.capacity)
         (zero,) = _indices(frames, ids < 0)
         frames[zero] = 0
@@ -135,8 +323,7 @@ class EpisodeStartFrames:
 
 
 class FrameStackView:
-    """
-    Read-only stand-in for ``ReplayBuffer.observations`` / ``next_observations``.
+    """Read-only stand-in for ``ReplayBuffer.observations`` / ``next_observations``.
 
     ``view[slots, envs]`` rebuilds the stacks of those transitions, so SB3's
     ``NStepReplayBuffer._get_samples`` (n-step windows, write-head cut, reward scaling) runs unchanged on a
@@ -165,8 +352,7 @@ class FrameStackView:
 
 
 class FrameStackReplayBuffer(NStepReplayBuffer):
-    """
-    n-step replay buffer for frame-stacked observations that stores each frame once (spec "Replay memory").
+    """n-step replay buffer for frame-stacked observations that stores each frame once (docs/recipe.md, Replay memory).
 
     Sampling has exactly the semantics of SB3's ``NStepReplayBuffer`` (whose ``_get_samples`` it reuses):
     ``R_n = sum_k gamma^k r_k`` cut at the first termination or truncation, ``discounts`` =
@@ -189,15 +375,18 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
     :param n_envs: Number of parallel environments
     :param optimize_memory_usage: Must be ``False``: this buffer already keeps every frame once
     :param handle_timeout_termination: Treat truncation (``TimeLimit.truncated``) as non-terminal
-    :param n_stack: Number of frames per observation (spec: 3)
-    :param n_steps: Number of steps of the n-step return (spec "Data": 3)
+    :param n_stack: Number of frames per observation (3 in the paper)
+    :param n_steps: Number of steps of the n-step return (3 in the paper; docs/recipe.md, n-step returns)
     :param gamma: Discount of the n-step return
     :param channels_order: Axis the frames are stacked on, ``"first"`` or ``"last"``; ``None`` detects it
         as ``VecFrameStack`` does (smallest dimension of an image space, else last)
     :param storage_device: ``None`` keeps frames in host NumPy arrays; a torch device (e.g. ``"cuda"``) keeps
-        them in tensors there and samples by torch indexing, without host-to-device copies of whole stacks
-    :param check_memory: Raise before allocating if the buffer at full capacity would not fit in the available
-        memory (host RAM, or the storage device's free memory for the frames)
+        them in tensors there and samples by torch indexing, without host-to-device copies of whole stacks;
+        ``"auto"`` picks ``device`` when it is a CUDA device whose free memory holds the frames at full capacity
+        with a margin, else the host (:func:`auto_storage_device`, which logs the choice). A pickled buffer is
+        device-agnostic: unpickling places the frames by this setting again, on the host where CUDA is missing.
+    :param check_memory: Raise :class:`InsufficientMemoryError` before allocating if the buffer at full capacity
+        would not fit in the available memory (host RAM, or the storage device's free memory for the frames)
     """
 
     def __init__(
@@ -246,23 +435,27 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         frame_shape[stack_axis] //= n_stack
         self.frame_shape = tuple(frame_shape)
         dtype = np.dtype(observation_space.dtype)
-        self.storage_device = None if storage_device is None else th.device(storage_device)
-        if self.storage_device is not None and self.storage_device.type == "cuda" and not th.cuda.is_available():
-            raise ValueError("storage_device='cuda' was requested but CUDA is not available: use storage_device=None")
+        #: The storage_device asked for (``None``, ``"auto"`` or a device name), resolved again when unpickled.
+        self.requested_storage_device = None if storage_device is None else str(storage_device)
+        if self.requested_storage_device not in (None, "auto"):
+            storage_device = th.device(storage_device)
+            if storage_device.type == "cuda" and not th.cuda.is_available():
+                raise ValueError(
+                    "storage_device='cuda' was requested but CUDA is not available: use storage_device=None or 'auto'"
+                )
 
         # Frames of the newest B + n_stack steps: the oldest transition's obs needs n_stack frames before it.
         self._ring_rows = self.buffer_size + n_stack
-        # Enough for episodes of >= 100 transitions (one stored frame each with zero or reset-frame padding).
-        start_capacity = math.ceil(self.buffer_size * n_envs / 100) + n_envs * n_stack
+        start_capacity = _start_capacity(self.buffer_size, n_envs, n_stack)
         action_dtype = np.dtype(self._maybe_cast_dtype(action_space.dtype))
+        frames, host = estimate_memory(
+            buffer_size, self.frame_shape, self.action_dim, n_envs, n_stack, dtype, action_dtype
+        )
+        self.storage_device = (
+            auto_storage_device(self.device, frames) if self.requested_storage_device == "auto" else storage_device
+        )
         if check_memory:
-            frame_bytes = math.prod(self.frame_shape) * dtype.itemsize
-            # action, float32 reward/done/timeout, uint8 episode_pos, int64 start_ids
-            per_slot = self.action_dim * action_dtype.itemsize + 3 * 4 + 1 + 8 * n_stack
-            self._check_memory(
-                frames=(self._ring_rows * n_envs + start_capacity) * frame_bytes,
-                host=self.buffer_size * n_envs * per_slot + n_envs * (math.prod(self.obs_shape) * dtype.itemsize + 1),
-            )
+            self._check_memory(frames=frames, host=host)
 
         self.frames = _allocate((self._ring_rows, n_envs, *self.frame_shape), dtype, self.storage_device)
         self.start_frames = EpisodeStartFrames(start_capacity, self.frame_shape, dtype, self.storage_device)
@@ -305,7 +498,7 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         for needed, where, available in needs:
             if needed > available:
                 fitting = int(self.buffer_size * self.n_envs * available / needed)
-                raise MemoryError(
+                raise InsufficientMemoryError(
                     f"FrameStackReplayBuffer at full capacity (buffer_size={self.buffer_size * self.n_envs}) "
                     f"needs {needed} bytes ({needed / 1e9:.2f} GB) of {where}, but only {available} bytes "
                     f"({available / 1e9:.2f} GB) are available. Use a smaller buffer_size (about {fitting} "
@@ -450,8 +643,7 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         return ids
 
     def _stacks(self, slots: np.ndarray, envs: np.ndarray, offset: int) -> Storage:
-        """
-        Rebuild the stacks of transitions ``(slots, envs)`` (1-D), by vectorised indexing.
+        """Rebuild the stacks of transitions ``(slots, envs)`` (1-D), by vectorised indexing.
 
         An episode's frames form the sequence ``V = [first observation's n_stack frames, newest frame of each
         next_obs]``; a transition at episode position ``d`` has ``obs = V[d : d + n]`` and
@@ -475,6 +667,7 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
 
         :param batch_size: Number of transitions
         :param env: The env's ``VecNormalize`` (or ``VecReturnScaling``), which scales the rewards
+        :return: the batch, with n-step rewards and ``discounts``
         """
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -490,10 +683,45 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         # Frames are addressed by absolute add step, so they stay valid; only the open episodes must end.
         self._episode_open[:] = False
 
+    def __getstate__(self) -> dict[str, Any]:
+        """The state with both frame stores as :class:`FramesToPickle`: device-agnostic, without a host copy."""
+        state = self.__dict__.copy()
+        state["frames"] = FramesToPickle(self.frames)
+        state["start_frames"] = start_frames = copy.copy(self.start_frames)
+        start_frames.frames = FramesToPickle(self.start_frames.frames)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled buffer, placing its frames by ``storage_device`` as requested at construction: on the
+        host where that was a CUDA device and CUDA is missing here (with a warning), and ``"auto"`` decided again."""
+        self.__dict__.update(state)
+        stores = [self.frames, self.start_frames.frames]
+        if all(isinstance(store, FramesToPickle) for store in stores):  # copy.copy: the state was never pickled
+            self.frames, self.start_frames.frames = (store.storage for store in stores)
+            return
+        if not all(isinstance(store, PickledFrames) for store in stores):
+            return  # pickled without __getstate__ (before it existed): the stores are arrays or tensors already
+        requested = state.get("requested_storage_device")
+        if requested == "auto":
+            device = auto_storage_device(self.device, sum(_nbytes(s.shape, s.dtype) for s in stores))
+        elif requested is None:
+            device = None
+        else:
+            device = th.device(requested)
+            if device.type == "cuda" and not th.cuda.is_available():
+                warnings.warn(
+                    f"This FrameStackReplayBuffer kept its frames on {requested} when it was pickled, but CUDA is not "
+                    "available here: the frames go to host memory (storage_device=None).",
+                    stacklevel=2,
+                )
+                device = None
+        self.storage_device = self.start_frames.device = device
+        self.frames = stores[0].place(device)
+        self.start_frames.frames = stores[1].place(device)
+
     @staticmethod
     def _normalize_obs(obs: Storage, env: VecNormalize | None = None) -> Storage:
-        """
-        SB3's observation normalisation, without ``VecNormalize``'s defensive deep copy of the batch when it
+        """SB3's observation normalisation, without ``VecNormalize``'s defensive deep copy of the batch when it
         does not normalise observations (``norm_obs=False``, as for pixels): rebuilt stacks are fresh arrays.
         """
         if env is None or not env.norm_obs:
@@ -506,21 +734,62 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         return env.normalize_obs(obs)
 
     def to_torch(self, array: Storage, copy: bool = False) -> th.Tensor:
-        """
-        Convert a batch array to a tensor on ``device``.
-
-        :param array: A NumPy array, or a tensor gathered from ``storage_device`` frames
-        :param copy: Copy NumPy data on the CPU. Unlike SB3's default, ``False``: every array ``_get_samples``
-            converts is already a fresh gather (fancy indexing copies), and copying a pixel batch again costs
-            more than gathering it.
+        """Convert a batch array to a tensor on ``device``.
 
         For a CUDA ``device`` the batch goes through page-locked memory (torch's caching host allocator, which
         keeps a block until the copy reading it has finished) with a non-blocking copy, so sampling the next
         batch on the host overlaps the transfer of this one instead of waiting for it (SB3's ``th.tensor`` copy
         is synchronous from pageable memory).
+
+        :param array: A NumPy array, or a tensor gathered from ``storage_device`` frames
+        :param copy: Copy NumPy data on the CPU. Unlike SB3's default, ``False``: every array ``_get_samples``
+            converts is already a fresh gather (fancy indexing copies), and copying a pixel batch again costs
+            more than gathering it.
+        :return: the tensor on ``device``
         """
         if isinstance(array, th.Tensor):
             return array.to(self.device, non_blocking=array.is_pinned())
         if self.device.type == "cuda":
             return th.from_numpy(np.require(array, requirements="C")).pin_memory().to(self.device, non_blocking=True)
         return super().to_torch(array, copy=copy)
+
+
+class _FollowingObservations:
+    """``next_observations[i, env]`` of a memory-optimised buffer: ``observations[(i + 1) % size, env]``."""
+
+    def __init__(self, observations: np.ndarray):
+        self.observations = observations
+
+    def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        rows, envs = index
+        return self.observations[(rows + 1) % self.observations.shape[0], envs]
+
+
+class MemoryEfficientNStepReplayBuffer(NStepReplayBuffer):
+    """SB3's ``NStepReplayBuffer`` with ``optimize_memory_usage=True``, which SB3 refuses: each observation is stored
+    once, the next observation of row ``i`` being row ``i + 1`` (SB3's ``ReplayBuffer`` variant). The n-step
+    returns are SB3's own computation; the last step of every n-step window ends at or before the newest row
+    (SB3 cuts windows there), whose following observation is the newest one stored. As with SB3's variant, timeouts
+    cannot be handled (``handle_timeout_termination=False``) and ``learn()`` after a reset of the step count
+    truncates the last stored episode.
+
+    :param args: ``ReplayBuffer``'s arguments
+    :param n_steps: steps of the returns
+    :param gamma: their discount
+    :param kwargs: ``ReplayBuffer``'s keyword arguments
+    """
+
+    def __init__(self, *args: Any, n_steps: int = 3, gamma: float = 0.99, **kwargs: Any):
+        # NStepReplayBuffer.__init__ only stores n_steps and gamma, then refuses optimize_memory_usage.
+        ReplayBuffer.__init__(self, *args, **kwargs)
+        self.n_steps = n_steps
+        self.gamma = gamma
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        if not self.optimize_memory_usage:
+            return super()._get_samples(batch_inds, env)
+        self.next_observations = _FollowingObservations(self.observations)  # type: ignore[assignment]
+        try:
+            return super()._get_samples(batch_inds, env)
+        finally:
+            del self.next_observations  # SB3's memory-optimised buffer has no such array

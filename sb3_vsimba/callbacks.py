@@ -1,4 +1,4 @@
-"""SB3 callbacks of the paper's protocol: evaluation (spec, "Environments" / "Metrics"; issue 4)."""
+"""SB3 callbacks of the paper's protocol: evaluation (docs/recipe.md, Evaluation protocol; issue 4)."""
 
 import csv
 import os
@@ -10,6 +10,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from sb3_vsimba.diagnostics_callback import DiagnosticsCallback
 from sb3_vsimba.envs.wrappers import ActionRepeat
+from sb3_vsimba.errors import InvalidValueError
 
 
 def _vec_wrappers(venv: VecEnv) -> list[VecEnv]:
@@ -24,6 +25,7 @@ def detect_action_repeat(venv: VecEnv) -> int:
     """The action repeat of a VecEnv's envs: ``ActionRepeat.repeat`` when they are wrapped with it, else 1.
 
     :param venv: the (evaluation) VecEnv
+    :return: simulator steps per agent step
     """
     if not venv.env_is_wrapped(ActionRepeat, indices=[0])[0]:
         return 1
@@ -82,7 +84,9 @@ class VSimbaEvalCallback(EvalCallback):
         action_repeat: int | None = None,
     ) -> None:
         if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
-            raise ValueError(f"n_eval_episodes must be a positive int (the paper uses 10), got {n_eval_episodes!r}")
+            raise InvalidValueError(
+                f"n_eval_episodes must be a positive int (the paper uses 10), got {n_eval_episodes!r}"
+            )
         if action_repeat is not None and (
             isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1
         ):

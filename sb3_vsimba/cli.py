@@ -1,4 +1,4 @@
-"""The ``sb3-vsimba`` command: ``train``, ``enjoy`` and ``plot`` (issue 4).
+"""The ``sb3-vsimba`` command: ``train``, ``enjoy``, ``plot`` (issue 4) and ``sweep`` (issue 13, sb3_vsimba.sweep).
 
     sb3-vsimba train --env vsimba/dmc-cheetah-run-v0 --seed 0 -f logs -tb logs/tb   # rl-zoo3's flags, see train.py
     sb3-vsimba enjoy --env vsimba/dmc-cheetah-run-v0 -f logs -n 5 --video-folder videos
@@ -9,9 +9,13 @@ Without the console script: ``python -m sb3_vsimba.cli ...``.
 
 import argparse
 import os
-from collections.abc import Sequence
+import sys
+import traceback
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 from huggingface_sb3 import EnvironmentName
@@ -20,9 +24,13 @@ from rl_zoo3.utils import StoreDict, get_model_path
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecVideoRecorder
 
+from sb3_vsimba.buffers import InsufficientMemoryError
+from sb3_vsimba.checkpoints import InsufficientDiskSpaceError
 from sb3_vsimba.env_util import make_vsimba_env
-from sb3_vsimba.envs import ENV_IDS, suite_info
+from sb3_vsimba.envs import ENV_IDS, RenderingUnavailableError, suite_info
+from sb3_vsimba.errors import InputNotFoundError, InvalidValueError, UsageError
 from sb3_vsimba.plots import plot_log_dir, read_run_args
+from sb3_vsimba.sweep.cli import sweep
 from sb3_vsimba.train import ALGO, EVAL_SEED_OFFSET, register, train
 
 
@@ -111,10 +119,10 @@ def enjoy(argv: Sequence[str] | None = None) -> EnjoyResult:
     """
     args = _enjoy_parser().parse_args(argv)
     if args.n_episodes < 1:
-        raise ValueError(f"--n-episodes must be at least 1, got {args.n_episodes}")
+        raise InvalidValueError(f"--n-episodes must be at least 1, got {args.n_episodes}")
     register()
     if args.algo not in ALGOS:
-        raise ValueError(f"Unknown --algo {args.algo!r}; rl-zoo3 knows {', '.join(sorted(ALGOS))}")
+        raise InvalidValueError(f"Unknown --algo {args.algo!r}; rl-zoo3 knows {', '.join(sorted(ALGOS))}")
     env_name = EnvironmentName(args.env)
     try:
         _, model_path, log_path = get_model_path(
@@ -127,7 +135,7 @@ def enjoy(argv: Sequence[str] | None = None) -> EnjoyResult:
             args.load_last_checkpoint,
         )
     except AssertionError as error:  # rl-zoo asserts that the run folder exists
-        raise FileNotFoundError(
+        raise InputNotFoundError(
             f"{error}: train first (`sb3-vsimba train --algo {args.algo} --env {args.env} -f {args.folder}`) or pass "
             "the right -f / --exp-id"
         ) from error
@@ -195,23 +203,68 @@ def plot(argv: Sequence[str] | None = None) -> list[Path]:
     return written
 
 
-COMMANDS = {"train": train, "enjoy": enjoy, "plot": plot}
+COMMANDS = {"train": train, "enjoy": enjoy, "plot": plot, "sweep": sweep}
+
+
+#: The exceptions that are mistakes in what the user asked for, not bugs: ``sb3-vsimba`` reports them on one line.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    UsageError,  # the command line, the YAML, a missing input or optional package (sb3_vsimba.errors)
+    RenderingUnavailableError,  # pre-flight: no OpenGL backend renders offscreen (names the packages to install)
+    InsufficientMemoryError,  # pre-flight: the replay buffer at full capacity does not fit in memory
+    InsufficientDiskSpaceError,  # pre-flight: the checkpoints do not fit on the disk
+)
+
+#: Set to 1 (or pass ``--debug``) to see the traceback of a user error.
+DEBUG_ENV = "SB3_VSIMBA_DEBUG"
+
+
+@contextmanager
+def _parser_errors_raise() -> Iterator[None]:
+    """Make argparse parsers raise :class:`~sb3_vsimba.errors.UsageError` instead of printing their usage and exiting.
+
+    Patched on the class because rl-zoo3 builds its parser inside ``rl_zoo3.train.train``, out of reach of a subclass.
+    """
+
+    def error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+        raise UsageError(f"{message} (`{parser.prog} -h` lists the options)")
+
+    original = argparse.ArgumentParser.error
+    argparse.ArgumentParser.error = error  # type: ignore[method-assign,assignment]
+    try:
+        yield
+    finally:
+        argparse.ArgumentParser.error = original  # type: ignore[method-assign]
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``sb3-vsimba`` console script.
 
+    A user error (:data:`USER_ERRORS`) ends the command with one line on stderr, ``sb3-vsimba: error: MESSAGE``, and
+    exit status 2; ``--debug`` (anywhere on the command line) or ``SB3_VSIMBA_DEBUG=1`` prints its traceback first.
+    Any other exception is a bug and propagates with its traceback.
+
     :param argv: command-line arguments (``sys.argv[1:]`` when ``None``)
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     parser = argparse.ArgumentParser(
         prog="sb3-vsimba",
         description="Train (rl-zoo3 with V-Simba), replay and plot V-Simba agents. "
         "`sb3-vsimba COMMAND -h` lists a command's options.",
     )
+    parser.add_argument("--debug", action="store_true", help=f"traceback of a user error (or set {DEBUG_ENV}=1)")
     parser.add_argument("command", choices=sorted(COMMANDS), help="what to do")
     parser.add_argument("args", nargs=argparse.REMAINDER, help="the command's arguments")
-    args = parser.parse_args(argv)
-    COMMANDS[args.command](args.args)
+    try:
+        with _parser_errors_raise():
+            args = parser.parse_args([arg for arg in argv if arg != "--debug"])
+            COMMANDS[args.command](args.args)
+    except USER_ERRORS as error:
+        if debug:
+            traceback.print_exc()
+        message = " ".join(str(error).split()) or type(error).__name__
+        print(f"sb3-vsimba: error: {message}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -17,31 +17,19 @@ Readings this module fixes where the paper is loose:
   critic: inside each residual MLP block); its stem, LayerNorms and pooling have none, so they are not
   layers for this metric. Hooks see only ``nn.ReLU`` modules, not ``F.relu`` calls; a ReLU applied to
   channel-last maps ``(B, H, W, C)`` (a pointwise ``nn.Linear`` on permuted maps) needs ``unit_dim=-1``.
-- effective norm: the spec's ``sum_i w_i ||theta_i||_2`` with ``w_i = numel_i / sum_j numel_j`` is the
-  default (``p=1``); the paper writes the left side squared, which SimbaV2's reference code computes as
+- effective norm: ``sum_i w_i ||theta_i||_2`` with ``w_i = numel_i / sum_j numel_j`` is the default (``p=1``,
+  docs/recipe.md, Diagnostics); the paper writes the left side squared, which SimbaV2's reference code computes as
   ``sqrt(sum_i w_i ||theta_i||_2^2)``: ``p=2`` gives that reading.
 - sharpness: the largest *algebraic* eigenvalue ``lambda_max`` of the Hessian, as the paper writes
   (``lambda_max(nabla^2 L)``), not the largest in magnitude: when the loss sits near a saddle whose most
   negative curvature dominates, the reported value is still the top of the spectrum (it may be negative
   only when the Hessian is negative definite).
 
-Cost of one call, relative to one critic loss + ``backward()`` (the unit below), measured for the
-V-Simba ``CnnPolicy`` critic loss (encoder + categorical head, 4.77M parameters, batch 256 of 9x84x84
-frames, A = 6) on the 2-core development CPU while other jobs shared it (load 2 to 11, so ratios are
-good to about +-50%; one unit took 1.8 to 4.3 s there):
-
-- ``sharpness`` (Lanczos, defaults ``max_iter=20, tol=1e-3``): converged after 8 Hessian-vector products
-  (HVPs), 32 to 40 units in three runs; 80 to 127 units when all 20 are used. One HVP (double backward)
-  costs 4 to 6 units at batch 256 (1.3 at batch 32; a profile shows mostly elementwise products), so
-  budget ``1 + 5 * max_iter`` units. Memory: ``max_iter`` Lanczos vectors of the parameter size
-  (20 x 4.77M float32 = 0.38 GB) plus the double-backward graph.
-- ``collect_activations`` + ``dormant_ratio`` for the encoder and critic groups: 1.0 to 1.3 units (two
-  no-grad forwards with hooks and copies; timed on the ``nn.Linear`` outputs of an earlier version of the
-  blocks, which called ``F.relu``; they now use ``nn.ReLU`` modules, whose outputs are recorded).
-- ``feature_diversity``, ``effective_feature_norm``, ``effective_param_norm``, ``effective_grad_norm``
-  together: under 0.1 unit.
-
-At the paper's rate (one measurement every 10,000 updates) this adds well under 1% to training.
+Cost: ``sharpness`` dominates. Each of its at most ``max_iter`` Hessian-vector products is a double backward
+through the loss's graph, and it keeps ``max_iter`` Lanczos vectors of the parameters' size (20 x 4.77M float32 =
+0.38 GB for the V-Simba critic) plus the double-backward graph. The dormant ratio costs two no-grad forwards with
+hooks; the other metrics are cheap reductions. Timings per part and per call: benchmarks/README.md, "What one
+diagnostics call costs".
 """
 
 from __future__ import annotations
@@ -71,8 +59,7 @@ ACTIVATION_TYPES: tuple[type[nn.Module], ...] = (
 
 
 class ActivationRecorder:
-    """
-    Context manager that records the outputs of chosen submodules during forward passes.
+    """Context manager that records the outputs of chosen submodules during forward passes.
 
     Inside the ``with`` block every call of a matching submodule stores a detached copy of its output
     (a copy, so later in-place operations of the network cannot alter it). A module called ``k`` times
@@ -141,8 +128,7 @@ def collect_activations(
     layer_types: tuple[type[nn.Module], ...] = ACTIVATION_TYPES,
     exclude: Iterable[nn.Module] = (),
 ) -> dict[str, torch.Tensor]:
-    """
-    Run ``forward_fn`` without gradient and return the outputs of ``module``'s nonlinearities.
+    """Run ``forward_fn`` without gradient and return the outputs of ``module``'s nonlinearities.
 
     Example, the critic group of a SAC policy without its encoder::
 
@@ -168,8 +154,7 @@ def collect_activations(
 
 
 def unit_scores(activation: torch.Tensor, unit_dim: int = 1) -> torch.Tensor:
-    """
-    ReDo unit scores of one layer (paper, appendix A, "Dormant ratio"; Sokar et al. 2023).
+    """ReDo unit scores of one layer (paper, appendix A, "Dormant ratio"; Sokar et al. 2023).
 
     ``s_i = E_x |h_i(x)| / ((1/H) sum_k E_x |h_k(x)|)``, with the expectation over the batch (dim 0) and
     over every other dim except ``unit_dim``: for conv maps a unit is a channel, averaged over space.
@@ -201,8 +186,7 @@ def dormant_ratio(
     tau: float = 0.1,
     unit_dim: int = 1,
 ) -> float:
-    """
-    Fraction of tau-dormant units over all units of all layers (paper, appendix A; spec "Diagnostics").
+    """Fraction of tau-dormant units over all units of all layers (paper, appendix A; docs/recipe.md, Diagnostics).
 
     A unit is dormant when its score (:func:`unit_scores`) is ``<= tau``; the scores are normalised per
     layer, the fraction is taken over the units of all layers together (as SimbaV2's and ReDo's
@@ -231,8 +215,7 @@ def dormant_ratio(
 
 
 def feature_diversity(features: torch.Tensor, eps: float = 1e-8) -> float:
-    """
-    Mean pairwise cosine distance of a batch (paper, appendix A, "Feature diversity"; ConvNeXt-V2).
+    """Mean pairwise cosine distance of a batch (paper, appendix A, "Feature diversity"; ConvNeXt-V2).
 
     ``(1/B^2) sum_i sum_j (1 - cos(X_i, X_j)) / 2`` in O(B * D): with unit rows ``u_i``,
     ``sum_ij cos(X_i, X_j) = ||sum_i u_i||^2``. Rows are normalised as in
@@ -254,7 +237,7 @@ def feature_diversity(features: torch.Tensor, eps: float = 1e-8) -> float:
 def _weighted_norm_mean(norms: Sequence[float], dims: Sequence[int], p: float) -> float:
     """``(sum_i w_i n_i^p)^(1/p)`` with ``w_i = dim_i / sum_j dim_j`` (appendix A's dimension weights)."""
     if not (math.isfinite(p) and p > 0):
-        raise ValueError(f"p must be a finite number > 0 (1: the spec's reading, 2: SimbaV2's), got {p}")
+        raise ValueError(f"p must be a finite number > 0 (1: the default reading, 2: SimbaV2's), got {p}")
     total = sum(dims)
     if total == 0:
         raise ValueError("all tensors are empty: the effective norm needs at least one element")
@@ -262,8 +245,7 @@ def _weighted_norm_mean(norms: Sequence[float], dims: Sequence[int], p: float) -
 
 
 def effective_norm(tensors: Iterable[torch.Tensor], p: float = 1.0) -> float:
-    """
-    Effective norm of a set of vectors and matrices (paper, appendix A, "Norms"; SimbaV2).
+    """Effective norm of a set of vectors and matrices (paper, appendix A, "Norms"; SimbaV2).
 
     ``sum_i w_i ||t_i||_2`` (Frobenius for matrices and conv kernels), ``w_i = numel_i / sum_j numel_j``;
     with ``p != 1``, ``(sum_i w_i ||t_i||_2^p)^(1/p)`` (``p=2``: SimbaV2's reference code).
@@ -284,23 +266,23 @@ def _parameters(params: nn.Module | Iterable[torch.Tensor]) -> list[torch.Tensor
 
 
 def effective_param_norm(params: nn.Module | Iterable[torch.Tensor], p: float = 1.0) -> float:
-    """
-    Effective parameter norm ``||theta||_eff`` (paper, appendix A, "Norms"): :func:`effective_norm`
+    """Effective parameter norm ``||theta||_eff`` (paper, appendix A, "Norms"): :func:`effective_norm`
     of every parameter tensor (weights, biases, LayerNorm affines).
 
     :param params: a module (all its parameters) or the parameter tensors
     :param p: see :func:`effective_norm`
+    :return: the effective norm
     """
     return effective_norm(_parameters(params), p)
 
 
 def effective_grad_norm(params: nn.Module | Iterable[torch.Tensor], p: float = 1.0) -> float:
-    """
-    Effective gradient norm (paper, appendix A, "Norms"): :func:`effective_norm` of the ``.grad`` of the
+    """Effective gradient norm (paper, appendix A, "Norms"): :func:`effective_norm` of the ``.grad`` of the
     parameters that have one, weighted by their own sizes; parameters without a gradient are left out.
 
     :param params: a module (all its parameters) or the parameter tensors
     :param p: see :func:`effective_norm`
+    :return: the effective norm
     """
     grads = [q.grad for q in _parameters(params) if q.grad is not None]
     if not grads:
@@ -309,13 +291,13 @@ def effective_grad_norm(params: nn.Module | Iterable[torch.Tensor], p: float = 1
 
 
 def effective_feature_norm(features: torch.Tensor | Sequence[torch.Tensor], p: float = 1.0) -> float:
-    """
-    Effective feature norm (paper, appendix A, "Norms"): per feature tensor, the L2 norm of each sample's
+    """Effective feature norm (paper, appendix A, "Norms"): per feature tensor, the L2 norm of each sample's
     feature vector averaged over the batch (SimbaV2's ``featnorm``); several tensors (layers) are
     combined with the dimension weights ``w_i = D_i / sum_j D_j``, ``D_i`` the per-sample size.
 
     :param features: ``(B, D, ...)`` features (trailing dims flattened), or a sequence of them
     :param p: see :func:`effective_norm`
+    :return: the effective norm
     """
     tensors = [features] if isinstance(features, torch.Tensor) else list(features)
     if not tensors:
@@ -330,8 +312,7 @@ def effective_feature_norm(features: torch.Tensor | Sequence[torch.Tensor], p: f
 def _lanczos_top(
     matvec: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor, max_iter: int, tol: float
 ) -> tuple[float, bool]:
-    """
-    Largest Ritz value of symmetric Lanczos with full reorthogonalisation (Golub & Van Loan, 10.1).
+    """Largest Ritz value of symmetric Lanczos with full reorthogonalisation (Golub & Van Loan, 10.1).
 
     Converged when the Ritz residual ``|beta_k y_k[-1]|`` (an eigenvalue lies within it) is at most
     ``tol * |theta|``. Returns ``(theta, converged)``.
@@ -374,8 +355,7 @@ def _power_top(
     tol: float,
     shift: float = 0.0,
 ) -> tuple[float, bool]:
-    """
-    Dominant (largest-magnitude) eigenvalue of ``A - shift * I`` by power iteration with Rayleigh
+    """Dominant (largest-magnitude) eigenvalue of ``A - shift * I`` by power iteration with Rayleigh
     quotients; converged when the quotient changes by at most ``tol`` relatively. Returns
     ``(eigenvalue of A - shift * I, converged)``.
     """
@@ -402,9 +382,8 @@ def sharpness(
     method: Literal["lanczos", "power"] = "lanczos",
     generator: torch.Generator | None = None,
 ) -> float:
-    """
-    Sharpness of the loss landscape: the largest eigenvalue of the Hessian of the loss with respect to
-    ``params`` (paper, appendix A, "Sharpness"; spec "Diagnostics"), from Hessian-vector products.
+    """Sharpness of the loss landscape: the largest eigenvalue of the Hessian of the loss with respect to
+    ``params`` (paper, appendix A, "Sharpness"; docs/recipe.md, Diagnostics), from Hessian-vector products.
 
     ``loss_fn`` is called once; its gradient is taken with ``create_graph=True`` and every
     Hessian-vector product is a double backward through that graph (``torch.autograd.grad``, which

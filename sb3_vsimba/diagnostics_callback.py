@@ -11,15 +11,10 @@ global random state (SB3's buffers sample with ``np.random``), takes gradients w
 ``.grad`` is written), steps no optimiser, and only reads the replay buffer. The same seed gives the same
 parameters with and without the callback (tested inside ``learn()`` on a rendered DMC env).
 
-Cost of one call with the defaults (batch 256, Lanczos capped at 20 Hessian-vector products) on 9x84x84 frame
-stacks (cartpole, A = 1), measured with ``python benchmarks/diagnostics_compare.py --time-calls --diag-batch-size
-256`` on the idle 2-core development CPU (median of two calls after a warm-up): V-Simba (``CnnPolicy``) 15.5 s,
-the time of 26 training updates at batch 256 (0.60 s each); DrQ-v2 (``DrQv2Policy``) 12.4 s, 13 updates (0.96 s
-each). With other jobs loading the CPU the same measurement gave 149 s / 21 updates and 59 s / 12 updates. The
-first call of a process is slower (one-time kernel set-up). The sharpness dominates: each Hessian-vector product
-is a double backward through encoder and critic, 4-6 times a critic-loss backward (see
-:mod:`sb3_vsimba.diagnostics`); everything else is three no-grad forward passes and two backward passes. At the
-paper's rate (every 10,000 updates) that is about 0.2% of training.
+Cost: the sharpness dominates, each of its Hessian-vector products being a double backward through encoder and critic;
+everything else is three no-grad forward passes and two backward passes. At the paper's rate (every 10,000 updates) the
+calls are a small share of training; the first call of a process is slower (one-time kernel set-up). Measured figures:
+benchmarks/README.md, "What one diagnostics call costs".
 """
 
 from __future__ import annotations
@@ -56,13 +51,12 @@ if TYPE_CHECKING:
 def critic_loss_closure(
     model: VSimbaSAC, data: ReplayBufferSamples, observations: th.Tensor, next_observations: th.Tensor
 ) -> Callable[[], th.Tensor]:
-    """
-    The critic + encoder loss of ``VSimbaSAC.train`` (step 3, spec "Losses") on a fixed batch, as a function of
-    the encoder's and critic heads' parameters.
+    """The critic + encoder loss of ``VSimbaSAC.train`` (step 3; docs/recipe.md, Losses) on a fixed batch, as a function
+    of the encoder's and critic heads' parameters.
 
-    The TD target is built once, here, by the same ``VSimbaSAC._critic_target`` that ``train`` uses (current actor
+    The TD target is built once, here, by :meth:`VSimbaSAC.td_target`, the target ``train`` uses (current actor
     and temperature, next actions sampled from torch's global RNG, online encoder at ``s'``, target head); the
-    returned closure recomputes only the online side (``VSimbaSAC._critic_loss_to``), so it can be differentiated
+    returned closure recomputes only the online side (:meth:`VSimbaSAC.critic_loss_to`), so it can be differentiated
     twice (:func:`~sb3_vsimba.diagnostics.sharpness`).
 
     :param model: the VSimbaSAC model
@@ -71,13 +65,10 @@ def critic_loss_closure(
     :param next_observations: ``data.next_observations`` likewise
     :return: a zero-argument callable returning the scalar loss
     """
-    encoder, critic = model.policy.encoder, model.policy.critic
-    with th.no_grad():
-        next_features = critic.extract_features(next_observations, encoder)
-    target = model._critic_target(next_features, data.rewards, model._discounts(data), data.dones, model._ent_coef())
+    target = model.td_target(data, next_observations)
 
     def loss() -> th.Tensor:
-        return model._critic_loss_to(critic.extract_features(observations, encoder), data.actions, target)
+        return model.critic_loss_to(observations, data.actions, target)
 
     return loss
 
@@ -138,8 +129,7 @@ def compute_diagnostics(
     sharpness_tol: float = 1e-3,
     sharpness_method: Literal["lanczos", "power"] = "lanczos",
 ) -> dict[str, float]:
-    """
-    All diagnostics of the paper's Figure 2(b) on one replay batch (appendix A, "Metrics").
+    """All diagnostics of the paper's Figure 2(b) on one replay batch (appendix A, "Metrics").
 
     The observations are augmented as in training (``model._augment``, DrQ's random shift) and every metric sees
     that same batch. Module groups: ``encoder`` (the shared features extractor), ``actor`` (the actor without the
@@ -165,7 +155,7 @@ def compute_diagnostics(
     ``.grad``, steps no optimiser and changes no parameter.
 
     :param model: a VSimbaSAC model (any :class:`~sb3_vsimba.policies.VSimbaPolicy`, comparison policies included)
-    :param data: a replay batch, e.g. ``model.replay_buffer.sample(256, env=model._vec_normalize_env)``
+    :param data: a replay batch, e.g. ``model.sample_replay(256)``
     :param tau: the dormancy threshold (0.1 in the paper)
     :param sharpness_max_iter: the cap on Hessian-vector products
     :param sharpness_tol: the relative tolerance of the eigenvalue
@@ -204,7 +194,7 @@ def compute_diagnostics(
     with th.enable_grad():
         critic_loss = loss_fn()
         critic_grads = th.autograd.grad(critic_loss, critic_params, allow_unused=True)
-        actions_pi, log_prob = actor.action_log_prob_from_features(features)
+        actions_pi, log_prob = actor.action_log_prob_from_features(policy.actor_features(observations, features))
         q_pi = q_networks.q_values(features, actions_pi).min(dim=0).values
         actor_loss = (model._ent_coef() * log_prob - q_pi).mean()
         actor_grads = th.autograd.grad(actor_loss, groups["actor"], allow_unused=True)
@@ -231,8 +221,7 @@ def compute_diagnostics(
 
 
 class DiagnosticsCallback(BaseCallback):
-    """
-    Log the paper's stability diagnostics (Figure 2(b); appendix A) every ``every_n_steps`` agent steps.
+    """Log the paper's stability diagnostics (Figure 2(b); appendix A) every ``every_n_steps`` agent steps.
 
     Each measurement samples ``batch_size`` transitions from the replay buffer, computes
     :func:`compute_diagnostics`, records every value under ``diagnostics/<key>`` and dumps the logger at the
@@ -320,7 +309,7 @@ class DiagnosticsCallback(BaseCallback):
         numpy_state = np.random.get_state()
         try:
             with th.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
-                data = model.replay_buffer.sample(self.batch_size, env=model._vec_normalize_env)  # type: ignore[union-attr]
+                data = model.sample_replay(self.batch_size)
                 return compute_diagnostics(
                     model,  # type: ignore[arg-type]
                     data,

@@ -1,4 +1,5 @@
-"""Build the paper's training VecEnv for a V-Simba id, and the discount heuristic (spec, "Data")."""
+"""Build the paper's training VecEnv for a V-Simba id, and the discount heuristic (docs/recipe.md, Environment
+pipeline and Discount heuristic)."""
 
 from collections.abc import Mapping
 from functools import partial
@@ -19,6 +20,7 @@ def heuristic_discount(episode_length: int) -> float:
     DMC (L = 500 agent steps) gives 0.99, Meta-World (250) 0.98, Adroit (100) 0.95.
 
     :param episode_length: episode length ``L`` in agent steps (after action repeat)
+    :return: the discount ``gamma``
     """
     if isinstance(episode_length, bool) or not isinstance(episode_length, (int, np.integer)) or episode_length < 1:
         raise ValueError(f"episode_length must be a positive number of agent steps, got {episode_length!r}")
@@ -72,9 +74,9 @@ def make_vsimba_env(
         Build an evaluation env with another seed (``sb3-vsimba train`` uses ``seed + 1000``), or it replays the
         training envs' initial states
     :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
-    :param frame_stack: frames per observation (spec: 3); 1 leaves single frames
-    :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (spec: on for training;
-        turn it off for evaluation envs)
+    :param frame_stack: frames per observation (3 in the paper, Appendix E); 1 leaves single frames
+    :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (on for training, docs/recipe.md,
+        Reward scaling; turn it off for evaluation envs)
     :param gamma: discount of the reward scaling's return; ``None``: the suite's heuristic discount
     :param env_kwargs: passed to the env: ``image_size``, ``camera``, ``action_repeat``, ``shadows``
     :param vec_env_kwargs: passed to the VecEnv class, e.g. ``{"start_method": "spawn"}``
@@ -86,7 +88,7 @@ def make_vsimba_env(
     """
     suite = suite_info(env_id)
     if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
-        raise ValueError(f"frame_stack must be a positive int (spec: 3), got {frame_stack!r}")
+        raise ValueError(f"frame_stack must be a positive int (the paper uses 3), got {frame_stack!r}")
     env_kwargs = dict(env_kwargs or {})
     if gamma is None:
         gamma = heuristic_discount(suite.episode_length(env_kwargs.get("action_repeat", ACTION_REPEAT)))

@@ -4,11 +4,11 @@ rl-zoo3 looks a sampler up in ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[algo
 hyperparameters of a stored trial (``--storage ... --study-name ... --trial-id N``), a converter in
 ``HYPERPARAMS_CONVERTER[algo]``; :func:`sb3_vsimba.train.register` puts these two there.
 
-The space is centred on the paper's values (Table 3; spec, "Optimiser" and "Data") and keeps what the paper
-fixes by design: the architecture's shape (encoder, LayerNorms, categorical critic with 101 atoms on [-5, 5]),
-the discount heuristic, reward scaling, frame stack, action repeat and an update-to-data ratio of 1. It tunes
-the optimiser (learning rate, weight decay), the batch size, the target momentum, the TD horizon, the initial
-temperature, and the critic's width and depth, which the paper names as the natural axis for scaling.
+The space is centred on the paper's values (Table 3; docs/recipe.md, Optimiser and Replay and update schedule) and
+keeps what the paper fixes by design: the architecture's shape (encoder, LayerNorms, categorical critic with 101
+atoms on [-5, 5]), the discount heuristic, reward scaling, frame stack, action repeat and an update-to-data ratio of
+1. It tunes the optimiser (learning rate, weight decay), the batch size, the target momentum, the TD horizon, the
+initial temperature, and the critic's width and depth, which the paper names as the natural axis for scaling.
 Parameters are sampled under the names of the hyperparameters they set (``weight_decay`` sets
 ``policy_kwargs.optimizer_kwargs``), so a study's ``best_params`` read as a configuration.
 """
@@ -52,7 +52,7 @@ def convert_vsimba_sac_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
         "policy_kwargs": {
             "critic_hidden_dim": params["critic_hidden_dim"],
             "critic_num_blocks": params["critic_num_blocks"],
-            # The spec's AdamW settings with the sampled weight decay.
+            # The paper's AdamW settings (docs/recipe.md, Optimiser) with the sampled weight decay.
             "optimizer_kwargs": {"weight_decay": params["weight_decay"], "betas": (0.9, 0.999), "eps": 1e-8},
         },
     }

@@ -15,6 +15,7 @@ rliable passes.
 """
 
 import csv
+import json
 import math
 import warnings
 from collections import defaultdict
@@ -33,6 +34,7 @@ from scipy.stats import trim_mean
 from tqdm.auto import tqdm
 
 from sb3_vsimba.envs import PAPER_TASKS
+from sb3_vsimba.errors import InputNotFoundError, InvalidValueError
 
 #: Benchmarks of the paper, in the order of its figures.
 BENCHMARK_TITLES: dict[str, str] = {
@@ -44,7 +46,23 @@ BENCHMARK_TITLES: dict[str, str] = {
 #: The group of tasks outside the paper's benchmarks (e.g. the demo tasks): per-task curves only.
 OTHER = "other"
 #: Display names of rl-zoo algorithm names.
-ALGO_LABELS: dict[str, str] = {"vsimba_sac": "V-Simba", "sac": "SAC (SB3 CnnPolicy)"}
+ALGO_LABELS: dict[str, str] = {
+    "vsimba_sac": "V-Simba",
+    "sac": "SAC (SB3 CnnPolicy)",
+    # `sb3-vsimba sweep` variants (sb3_vsimba.sweep.grid.VARIANTS); Table 1 rows by letter.
+    "vsimba": "V-Simba",
+    "drqv2": "DrQ-v2 networks",
+    "impala": "IMPALA encoder",
+    "no-ln": "(a) no LayerNorm",
+    "no-input-norm": "(b) no input norm",
+    "ln-no-affine": "(c) LayerNorm w/o affine",
+    "no-residual": "(d) no residual",
+    "no-wd": "(e) no weight decay",
+    "mse-critic": "(f) MSE critic",
+    "no-reward-scaling": "(g) no reward scaling",
+}
+#: The state file a sweep writes into each run's ``-f`` folder (``sb3_vsimba.sweep.state.RUN_FILE``).
+SWEEP_RUN_FILE = "sweep_run.json"
 
 _BENCHMARK_OF = {env_id: benchmark for benchmark, env_ids in PAPER_TASKS.items() for env_id in env_ids}
 
@@ -105,13 +123,18 @@ def read_run_args(path: str | Path) -> dict[str, Any]:
     """The command-line arguments of an rl-zoo run (its ``<run>/<env>/args.yml``) as a dict.
 
     :param path: the ``args.yml`` file
+    :return: the arguments
     """
     with Path(path).open() as file:
         return yaml.load(file, Loader=_RunArgsLoader)
 
 
 def task_label(env_id: str) -> str:
-    """``"vsimba/dmc-cheetah-run-v0"`` -> ``"cheetah-run"``: the id without namespace, suite and version."""
+    """``"vsimba/dmc-cheetah-run-v0"`` -> ``"cheetah-run"``: the id without namespace, suite and version.
+
+    :param env_id: a gymnasium id
+    :return: the short label
+    """
     name = env_id.split("/")[-1]
     for suite in ("dmc-", "metaworld-", "adroit-"):
         name = name.removeprefix(suite)
@@ -119,12 +142,20 @@ def task_label(env_id: str) -> str:
 
 
 def algo_label(algo: str) -> str:
-    """Display name of an algorithm."""
+    """Display name of an algorithm.
+
+    :param algo: the rl-zoo algorithm name, e.g. ``"vsimba_sac"``
+    :return: the name shown in figures and tables
+    """
     return ALGO_LABELS.get(algo, algo)
 
 
 def benchmark_of(env_id: str) -> str:
-    """The paper benchmark of a task (a key of ``PAPER_TASKS``), or :data:`OTHER`."""
+    """The paper benchmark of a task (a key of ``PAPER_TASKS``), or :data:`OTHER`.
+
+    :param env_id: a gymnasium id
+    :return: the benchmark's key
+    """
     return _BENCHMARK_OF.get(env_id, OTHER)
 
 
@@ -155,6 +186,10 @@ def read_run(npz_path: Path) -> Run | None:
     else:
         # Not an rl-zoo run folder: <algo>/<env>_<n>/ names are the best information left.
         algo, env_id, seed = run_dir.parent.name, run_dir.name.rsplit("_", 1)[0], None
+    # A run of `sb3-vsimba sweep` is named by its variant (several variants share an rl-zoo algorithm).
+    sweep_run = run_dir.parent.parent / SWEEP_RUN_FILE
+    if sweep_run.is_file():
+        algo = json.loads(sweep_run.read_text()).get("variant", algo)
     return Run(algo, str(env_id), seed, run_dir, steps, scores, metric, x_is_env_steps)
 
 
@@ -163,15 +198,18 @@ def load_runs(log_dir: str | Path, progress: bool = True) -> list[Run]:
 
     :param log_dir: an rl-zoo log folder (``-f`` of ``sb3-vsimba train``)
     :param progress: show a progress bar
-    :raises FileNotFoundError: when the folder holds no evaluation
+    :return: the runs
+    :raises InputNotFoundError: (a ``FileNotFoundError``) when the folder holds no evaluation
     """
     log_dir = Path(log_dir)
     if not log_dir.is_dir():
-        raise FileNotFoundError(f"{log_dir} is not a folder: pass the log folder given to `sb3-vsimba train -f`")
+        raise InputNotFoundError(f"{log_dir} is not a folder: pass the log folder given to `sb3-vsimba train -f`")
     files = sorted(log_dir.rglob("evaluations.npz"))
-    runs = [run for path in tqdm(files, desc="reading runs", disable=not progress) if (run := read_run(path))]
+    # No bar without files: an empty folder's error is then the only output.
+    bar = tqdm(files, desc="reading runs", disable=not progress or not files)
+    runs = [run for path in bar if (run := read_run(path))]
     if not runs:
-        raise FileNotFoundError(
+        raise InputNotFoundError(
             f"No evaluations.npz with evaluations under {log_dir}: train with evaluation on "
             "(`sb3-vsimba train --eval-freq N`, N > 0) and let it reach the first evaluation."
         )
@@ -182,6 +220,9 @@ def common_grid(runs: Iterable[Run]) -> np.ndarray:
     """The evaluation points of ``runs`` between the latest first and the earliest last evaluation.
 
     Inside that range every run is interpolated between two of its own evaluations, never extrapolated.
+
+    :param runs: the runs of one task
+    :return: the common x-axis points
     """
     runs = list(runs)
     start, end = max(run.steps[0] for run in runs), min(run.steps[-1] for run in runs)
@@ -190,7 +231,12 @@ def common_grid(runs: Iterable[Run]) -> np.ndarray:
 
 
 def interpolate(runs: Sequence[Run], grid: np.ndarray) -> np.ndarray:
-    """Scores of ``runs`` on ``grid`` (linear between evaluations): ``(len(runs), len(grid))``."""
+    """Scores of ``runs`` on ``grid``, linear between evaluations.
+
+    :param runs: the runs of one task
+    :param grid: x-axis points inside every run's range (:func:`common_grid`)
+    :return: ``(len(runs), len(grid))`` scores
+    """
     return np.stack([np.interp(grid, run.steps, run.scores) for run in runs])
 
 
@@ -236,7 +282,7 @@ def stratified_bootstrap(
     :return: the statistic on the data, the lower and the upper bound, each ``(points,)``
     """
     if reps < 1 or not 0.0 < confidence < 1.0:
-        raise ValueError(f"Need reps >= 1 and 0 < confidence < 1, got reps={reps}, confidence={confidence}")
+        raise InvalidValueError(f"Need reps >= 1 and 0 < confidence < 1, got reps={reps}, confidence={confidence}")
     rng = np.random.default_rng(seed)
     point = statistic([scores[None] for scores in per_task])[0]
     resampled = []
@@ -260,7 +306,13 @@ def _by(runs: Iterable[Run], *keys: str) -> dict[tuple, list[Run]]:
 
 
 def task_estimate(runs: Sequence[Run], reps: int = 2000, seed: int = 0) -> Estimate:
-    """Mean over the seeds of one algorithm on one task, with its 95% bootstrap interval, along the x-axis."""
+    """Mean over the seeds of one algorithm on one task, with its 95% bootstrap interval, along the x-axis.
+
+    :param runs: the runs (seeds) of one algorithm on one task
+    :param reps: bootstrap resamples
+    :param seed: seed of the resampling
+    :return: the estimate
+    """
     grid = common_grid(runs)
     value, low, high = stratified_bootstrap([interpolate(runs, grid)], aggregate_mean, reps=reps, seed=seed)
     return Estimate(grid, value, low, high, (len(runs),))
@@ -275,6 +327,7 @@ def benchmark_estimate(
     :param statistic: ``"Mean"`` or ``"IQM"``
     :param reps: bootstrap resamples
     :param seed: seed of the resampling
+    :return: the estimate
     """
     grid = common_grid(run for runs in runs_by_task for run in runs)
     per_task = [interpolate(runs, grid) for runs in runs_by_task]
@@ -365,7 +418,11 @@ class BenchmarkReport:
         return "success rate" if metrics == {"success rate"} else "return" if metrics == {"return"} else "score"
 
     def plot_tasks(self, benchmark: str, path: Path) -> None:
-        """One panel per task of ``benchmark``: each algorithm's mean over seeds and its 95% bootstrap band."""
+        """One panel per task of ``benchmark``: each algorithm's mean over seeds and its 95% bootstrap band.
+
+        :param benchmark: a key of ``PAPER_TASKS`` or :data:`OTHER`
+        :param path: the figure file to write
+        """
         env_ids = self.tasks[benchmark]
         columns = min(4, len(env_ids))
         rows = math.ceil(len(env_ids) / columns)
@@ -384,7 +441,11 @@ class BenchmarkReport:
         figure.savefig(path, dpi=110)
 
     def plot_aggregate(self, benchmark: str, path: Path) -> None:
-        """Mean and IQM over the tasks and seeds of ``benchmark``, with stratified bootstrap bands."""
+        """Mean and IQM over the tasks and seeds of ``benchmark``, with stratified bootstrap bands.
+
+        :param benchmark: a key of ``PAPER_TASKS``
+        :param path: the figure file to write
+        """
         figure = Figure(figsize=(5.0 * len(STATISTICS), 3.7), layout="constrained")
         axes = figure.subplots(1, len(STATISTICS), squeeze=False)
         total = len(PAPER_TASKS[benchmark])
@@ -440,7 +501,10 @@ class BenchmarkReport:
         return "\n".join(lines) + "\n"
 
     def write_curves(self, path: Path) -> None:
-        """Every estimate as CSV rows (benchmark, algo, task, statistic, steps, value, ci_low, ci_high, runs)."""
+        """Every estimate as CSV rows (benchmark, algo, task, statistic, steps, value, ci_low, ci_high, runs).
+
+        :param path: the CSV file to write
+        """
         with path.open("w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(["benchmark", "algo", "task", "statistic", "steps", "value", "ci_low", "ci_high", "runs"])

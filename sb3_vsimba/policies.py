@@ -1,11 +1,12 @@
-"""V-Simba's actor, categorical critic and policy (paper, section 4.3 "Predictor"; spec, "Predictor heads"
-and "Who trains what").
+"""V-Simba's actor, categorical critic and policy (paper, section 4.3 "Predictor"; docs/recipe.md, Predictor
+heads and Who trains what).
 
-One features extractor (the V-Simba encoder for images) is shared by the actor and the critic and trained
-by the critic loss alone: it sits in the critic's optimizer, never in the actor's, and the actor only ever
-sees detached features. SB3's ``share_features_extractor=True`` does the opposite (the actor loss trains
-the shared extractor), so this policy builds its own sharing instead of using that flag. The target network
-is a copy of the critic *head* (action embedding, trunk and output layer); there is no target encoder.
+By default one features extractor (the V-Simba encoder for images) is shared by the actor and the critic and
+trained by the critic loss alone: it sits in the critic's optimizer, never in the actor's, and the actor only ever
+sees detached features (SB3's shared extractor is the opposite: the actor loss trains it).
+``share_features_extractor=False`` gives the actor its own extractor trained by the actor loss, as in SB3's SAC.
+The target network is a copy of the critic *head* (action embedding, trunk and output layer); there is no target
+encoder.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution, StateDependentNoiseDistribution
 from stable_baselines3.common.policies import BaseModel, BasePolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -27,6 +28,7 @@ from torch import nn
 from sb3_vsimba.distributional import expected_value, make_support
 from sb3_vsimba.torch_layers import (
     ResidualMLP,
+    RunningObsNormalizer,
     SimbaStateExtractor,
     VSimbaCombinedExtractor,
     VSimbaEncoder,
@@ -35,7 +37,7 @@ from sb3_vsimba.torch_layers import (
     shift_and_l2_normalize,
 )
 
-#: Bounds of the actor's log standard deviation (spec, "Predictor heads").
+#: Bounds of the actor's log standard deviation (docs/recipe.md, Predictor heads).
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 
 CRITIC_TYPES = ("categorical", "mse")
@@ -61,7 +63,7 @@ class UnscaledPixels:
 
 class VSimbaActor(UnscaledPixels, BasePolicy):
     """The V-Simba actor: ``ResidualMLP(features_dim, 128, 1 block)`` and a tanh-squashed Gaussian whose
-    log-std is squashed into ``[-10, 2]`` (spec, "Predictor heads"). Deterministic actions are ``tanh(mean)``.
+    log-std is squashed into ``[-10, 2]`` (docs/recipe.md, Predictor heads). Deterministic actions are ``tanh(mean)``.
 
     Comparison actors (``sb3_vsimba.baselines``) subclass it and override :meth:`make_trunk` and
     :attr:`init_weights`; the ``mu`` and ``log_std`` heads and the sampling stay as here.
@@ -76,11 +78,19 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connections (Table 1 (d))
     :param normalize_images: divide uint8 images by 255 (SB3's preprocessing)
+    :param activation_fn: the trunk's activation (ReLU)
+    :param share_features_extractor: the extractor is the critic's (the paper): its output is detached here. With
+        ``False`` the actor owns it and the actor loss trains it, as in SB3's SAC
+    :param use_sde: explore with gSDE (SB3's ``StateDependentNoiseDistribution`` on the trunk's output, as SB3's
+        SAC actor) instead of the bounded-log-std Gaussian
+    :param log_std_init: gSDE's initial log standard deviation
+    :param use_expln: gSDE's ``expln`` instead of ``exp`` for the standard deviation
+    :param clip_mean: gSDE's bound on the mean (``Hardtanh``; 0 disables)
     """
 
     action_space: spaces.Box
 
-    #: Initialisation of the trunk and the heads: orthogonal weights (gain 1), zero biases (spec, "Encoder").
+    #: Initialisation of the trunk and the heads: orthogonal weights (gain 1), zero biases (docs/recipe.md, Encoder).
     init_weights = staticmethod(orthogonal_init)
 
     def __init__(
@@ -95,6 +105,12 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         normalize_images: bool = True,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        share_features_extractor: bool = True,
+        use_sde: bool = False,
+        log_std_init: float = -3.0,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
     ):
         super().__init__(
             observation_space,
@@ -110,13 +126,28 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
             layer_norm_affine,
             use_residual,
         )
+        self.activation_fn, self.share_features_extractor = activation_fn, share_features_extractor
+        self.use_sde, self.log_std_init, self.use_expln, self.clip_mean = use_sde, log_std_init, use_expln, clip_mean
         action_dim = get_action_dim(action_space)
         self.trunk = self.make_trunk()
-        self.mu = nn.Linear(hidden_dim, action_dim)
-        self.log_std = nn.Linear(hidden_dim, action_dim)
-        self.action_dist = SquashedDiagGaussianDistribution(action_dim)
-        for module in (self.trunk, self.mu, self.log_std):
-            module.apply(self.init_weights)
+        self.mu: nn.Module = nn.Linear(hidden_dim, action_dim)
+        self.log_std: nn.Module | nn.Parameter
+        if use_sde:
+            self.action_dist = StateDependentNoiseDistribution(
+                action_dim, full_std=True, use_expln=use_expln, learn_features=True, squash_output=True
+            )
+            self.mu, self.log_std = self.action_dist.proba_distribution_net(
+                latent_dim=hidden_dim, log_std_init=log_std_init, latent_sde_dim=hidden_dim
+            )
+            for module in (self.trunk, self.mu):
+                module.apply(self.init_weights)
+            if clip_mean > 0.0:
+                self.mu = nn.Sequential(self.mu, nn.Hardtanh(min_val=-clip_mean, max_val=clip_mean))
+        else:
+            self.log_std = nn.Linear(hidden_dim, action_dim)
+            self.action_dist = SquashedDiagGaussianDistribution(action_dim)
+            for module in (self.trunk, self.mu, self.log_std):
+                module.apply(self.init_weights)
 
     def make_trunk(self) -> nn.Module:
         """The trunk from ``features_dim`` encoder features to ``hidden_dim`` outputs, from the constructor
@@ -128,6 +159,7 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
             self.use_layer_norm,
             self.layer_norm_affine,
             self.use_residual,
+            self.activation_fn,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -139,28 +171,63 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
         return data
 
     def dist_params(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Mean and bounded log-std of the pre-tanh Gaussian: ``log_std = min + (max - min) (tanh(raw) + 1) / 2``."""
+        """Mean and bounded log-std of the pre-tanh Gaussian: ``log_std = min + (max - min) (tanh(raw) + 1) / 2``.
+
+        :param features: ``(B, features_dim)`` encoder features
+        :return: the mean and the log-std, ``(B, A)`` each
+        """
         latent = self.trunk(features)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (th.tanh(self.log_std(latent)) + 1.0)
         return self.mu(latent), log_std
+
+    def _own(self, features: th.Tensor) -> th.Tensor:
+        """The features as the actor may use them: detached from the critic's encoder when it is shared."""
+        return features.detach() if self.share_features_extractor else features
+
+    def get_std(self) -> th.Tensor:
+        """gSDE's standard deviation matrix (SB3's ``Actor.get_std``; SB3 logs its mean as ``train/std``)."""
+        if not self.use_sde:
+            raise ValueError("get_std() is only for gSDE: the actor was built with use_sde=False.")
+        return self.action_dist.get_std(self.log_std)  # type: ignore[arg-type,attr-defined]
+
+    def reset_noise(self, batch_size: int = 1) -> None:
+        """Sample new gSDE exploration matrices (SB3's ``Actor.reset_noise``).
+
+        :param batch_size: number of exploration matrices
+        """
+        if not self.use_sde:
+            raise ValueError("reset_noise() is only for gSDE: the actor was built with use_sde=False.")
+        self.action_dist.sample_weights(self.log_std, batch_size=batch_size)  # type: ignore[arg-type,attr-defined]
 
     def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Sample squashed actions and their log-probabilities (tanh-corrected) from encoder features.
 
         The numbers of SB3's ``SquashedDiagGaussianDistribution.log_prob_from_params`` (same noise draw, same
         ``1e-6`` in the tanh correction), written out: ``torch.distributions.Normal`` checks its two arguments and
-        the sample, three host synchronisations per call on a GPU, two calls per update.
+        the sample, three host synchronisations per call on a GPU, two calls per update. With gSDE, SB3's
+        ``StateDependentNoiseDistribution`` with the current exploration matrix.
+
+        :param features: ``(B, features_dim)`` encoder features (detached here)
+        :return: the actions ``(B, A)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``
         """
-        mean, log_std = self.dist_params(features.detach())
+        if self.use_sde:
+            latent = self.trunk(self._own(features))
+            return self.action_dist.log_prob_from_params(self.mu(latent), self.log_std, latent_sde=latent)
+        mean, log_std = self.dist_params(self._own(features))
         noise = th.empty_like(mean).normal_()
         actions = th.tanh(mean + noise * log_std.exp())
         log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
         return actions, log_prob - th.log(1 - actions.square() + self.action_dist.epsilon).sum(-1)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
-        return self.extract_features(obs, self.features_extractor).detach()
+        return self._own(self.extract_features(obs, self.features_extractor))
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        if self.use_sde:
+            latent = self.trunk(self._features(obs))
+            return self.action_dist.actions_from_params(
+                self.mu(latent), self.log_std, latent_sde=latent, deterministic=deterministic
+            )
         mean, log_std = self.dist_params(self._features(obs))
         return self.action_dist.actions_from_params(mean, log_std, deterministic=deterministic)
 
@@ -187,6 +254,7 @@ class CriticHead(nn.Module):
     :param input_normalization: keep the action embedding's LayerNorm (Table 1 (b))
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connections (Table 1 (d))
+    :param activation_fn: the trunk's activation (ReLU)
     """
 
     def __init__(
@@ -201,6 +269,7 @@ class CriticHead(nn.Module):
         input_normalization: bool = True,
         layer_norm_affine: bool = True,
         use_residual: bool = True,
+        activation_fn: type[nn.Module] = nn.ReLU,
     ):
         super().__init__()
         self.action_embed = nn.Sequential(
@@ -214,6 +283,7 @@ class CriticHead(nn.Module):
             use_layer_norm,
             layer_norm_affine,
             use_residual,
+            activation_fn,
         )
         self.out = nn.Linear(hidden_dim, n_outputs)
         self.apply(orthogonal_init)
@@ -274,7 +344,11 @@ class VSimbaQNetworks(nn.Module):
         return self.expected(self(features, actions))
 
     def expected(self, outputs: th.Tensor) -> th.Tensor:
-        """Expected values ``(..., B)`` of head outputs ``(..., B, n_outputs)``."""
+        """Expected values of head outputs.
+
+        :param outputs: ``(..., B, n_outputs)`` head outputs
+        :return: ``(..., B)`` expected values
+        """
         return expected_value(outputs, self.support) if self.categorical else outputs.squeeze(-1)
 
 
@@ -314,13 +388,14 @@ class VSimbaCritic(UnscaledPixels, BaseModel):
 
 
 def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer]) -> dict[str, Any]:
-    """The paper's optimiser settings for AdamW (spec, "Optimiser": weight decay 1e-2, betas (0.9, 0.999), eps
-    1e-8), plus ``fused=True`` where the class offers it (AdamW does, on CPU and GPU): one kernel per step instead
-    of a loop over parameters, about 3x faster on this package's CPU benchmark and far fewer GPU kernel launches,
-    with the same numbers up to float rounding (``tests/test_fast_path.py``). Any other optimiser class gets no
-    defaults, as in SB3 (the paper's settings are AdamW's; Adam's ``weight_decay`` would be an L2 penalty).
+    """The paper's optimiser settings for AdamW (docs/recipe.md, Optimiser: weight decay 1e-2, betas (0.9, 0.999), eps
+    1e-8), plus ``fused=True`` where the class offers it (AdamW does, on CPU and GPU): one kernel per step instead of a
+    loop over parameters, and far fewer GPU kernel launches, with the same numbers up to float rounding
+    (``tests/test_fast_path.py``; timings: benchmarks/README.md, "What makes (a) fast"). Any other optimiser class gets
+    no defaults, as in SB3 (the paper's settings are AdamW's; Adam's ``weight_decay`` would be an L2 penalty).
 
     :param optimizer_class: the optimiser the policy builds
+    :return: the keyword arguments (empty for other optimisers than AdamW)
     """
     if not issubclass(optimizer_class, th.optim.AdamW):
         return {}
@@ -328,6 +403,65 @@ def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer]) -> dict[
     if "fused" in inspect.signature(optimizer_class).parameters:
         kwargs["fused"] = True
     return kwargs
+
+
+#: The paper's heads (Table 3): ``net_arch=dict(pi=[128], qf=[512, 512])``.
+PAPER_HEADS = dict(actor_hidden_dim=128, actor_num_blocks=1, critic_hidden_dim=512, critic_num_blocks=2)
+
+_NET_ARCH_FORMS = (
+    "None (the paper's heads, i.e. dict(pi=[128], qf=[512, 512])), a list of k equal widths [w, ..., w] (k >= 1 "
+    "residual blocks of width w in both heads) or dict(pi=[w, ...], qf=[v, ...]) (each head on its own)"
+)
+
+
+def _head_from_list(layers: Any, net_arch: Any, head: str) -> tuple[int, int]:
+    if (
+        not isinstance(layers, (list, tuple))
+        or not layers
+        or not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in layers)
+        or len(set(layers)) != 1
+    ):
+        raise ValueError(
+            f"net_arch={net_arch!r}: the {head} entry {layers!r} has no V-Simba equivalent. A V-Simba head is a "
+            "residual MLP whose blocks all have one width. Supported forms: " + _NET_ARCH_FORMS + "."
+        )
+    return layers[0], len(layers)
+
+
+def net_arch_to_heads(net_arch: list[int] | dict[str, list[int]]) -> dict[str, int]:
+    """Map SB3's ``net_arch`` onto V-Simba's heads: each list ``[w] * k`` is a :class:`ResidualMLP` of width ``w``
+    with ``k`` residual blocks (after its input ``Linear`` and LayerNorm). A list sets both heads; ``dict(pi=...,
+    qf=...)`` the actor's and the critic's. Other forms (unequal widths, empty lists, other keys) raise a
+    ``ValueError`` that lists the supported ones.
+
+    :param net_arch: SB3's ``net_arch``
+    :return: ``actor_hidden_dim``, ``actor_num_blocks``, ``critic_hidden_dim``, ``critic_num_blocks``
+    """
+    if isinstance(net_arch, dict):
+        if set(net_arch) != {"pi", "qf"}:
+            raise ValueError(
+                f"net_arch={net_arch!r}: a dict needs exactly the keys 'pi' and 'qf' (as SB3's SAC). Supported "
+                "forms: " + _NET_ARCH_FORMS + "."
+            )
+        actor, critic = _head_from_list(net_arch["pi"], net_arch, "pi"), _head_from_list(net_arch["qf"], net_arch, "qf")
+    else:
+        actor = critic = _head_from_list(net_arch, net_arch, "list")
+    return dict(
+        actor_hidden_dim=actor[0], actor_num_blocks=actor[1], critic_hidden_dim=critic[0], critic_num_blocks=critic[1]
+    )
+
+
+def share_running_statistics(target: nn.Module, source: nn.Module) -> None:
+    """Make ``target`` (a second extractor built like ``source``) use ``source``'s running observation
+    normalisers: the statistics describe the collected data, which VSimbaSAC feeds to the critic's extractor.
+
+    :param target: the extractor that should read ``source``'s statistics
+    :param source: the extractor whose statistics VSimbaSAC updates
+    """
+    for name, module in source.named_modules():
+        if isinstance(module, RunningObsNormalizer):
+            parent, _, attribute = name.rpartition(".")
+            setattr(target.get_submodule(parent), attribute, module)
 
 
 #: Keyword arguments of the policy that also configure the features extractor when it accepts them.
@@ -368,7 +502,20 @@ class VSimbaPolicy(BasePolicy):
     :param optimizer_class: optimiser of actor, critic + encoder and temperature (AdamW)
     :param optimizer_kwargs: its keyword arguments (:func:`default_optimizer_kwargs`: weight decay 1e-2, eps 1e-8
         and the fused implementation by default)
-    :param use_sde: not supported (V-Simba explores with the squashed Gaussian)
+    :param use_sde: explore with gSDE as SB3's SAC does (SB3's ``StateDependentNoiseDistribution`` on the actor
+        trunk's output) instead of the paper's bounded-log-std Gaussian
+    :param net_arch: SB3's head sizes, mapped onto the residual heads (:func:`net_arch_to_heads`): ``[w] * k`` gives
+        actor and critic trunks of width ``w`` with ``k`` residual blocks, ``dict(pi=[w] * k, qf=[v] * m)`` sets
+        them separately; ``None`` keeps the paper's heads, ``dict(pi=[128], qf=[512, 512])``. Not combined with
+        ``actor_hidden_dim`` and the like
+    :param activation_fn: activation of the actor's and critic heads' residual blocks (ReLU; the encoder keeps
+        ReLU, as SB3's extractors ignore ``activation_fn``)
+    :param log_std_init: gSDE's initial log standard deviation (only with ``use_sde=True``, as in SB3)
+    :param use_expln: gSDE's ``expln`` (only with ``use_sde=True``, as in SB3)
+    :param clip_mean: gSDE's bound on the mean (only with ``use_sde=True``, as in SB3)
+    :param share_features_extractor: ``True`` (the paper): one extractor, in the critic's optimiser, trained by
+        the critic loss, read detached by the actor. ``False``: the actor gets its own extractor, in the actor's
+        optimiser and trained by the actor loss, as in SB3's SAC (running observation statistics stay shared)
     """
 
     actor: VSimbaActor
@@ -380,10 +527,10 @@ class VSimbaPolicy(BasePolicy):
         observation_space: spaces.Space,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        actor_hidden_dim: int = 128,
-        actor_num_blocks: int = 1,
-        critic_hidden_dim: int = 512,
-        critic_num_blocks: int = 2,
+        actor_hidden_dim: int | None = None,
+        actor_num_blocks: int | None = None,
+        critic_hidden_dim: int | None = None,
+        critic_num_blocks: int | None = None,
         action_embed_dim: int = 128,
         n_critics: int = 1,
         critic_type: str = "categorical",
@@ -400,9 +547,40 @@ class VSimbaPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_sde: bool = False,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        log_std_init: float = -3.0,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        share_features_extractor: bool = True,
     ):
-        if use_sde:
-            raise ValueError("VSimbaPolicy does not support gSDE (use_sde=True); V-Simba uses a squashed Gaussian.")
+        if not use_sde:
+            for name, value, default in (
+                ("log_std_init", log_std_init, -3.0),
+                ("use_expln", use_expln, False),
+                ("clip_mean", clip_mean, 2.0),
+            ):
+                if value != default:
+                    raise ValueError(
+                        f"{name}={value!r} only configures gSDE, as in SB3's SAC: pass use_sde=True with it, or drop "
+                        f"it (without gSDE the actor's log-std is a learned output bounded to [{LOG_STD_MIN:g}, "
+                        f"{LOG_STD_MAX:g}])."
+                    )
+        heads = dict(
+            actor_hidden_dim=actor_hidden_dim,
+            actor_num_blocks=actor_num_blocks,
+            critic_hidden_dim=critic_hidden_dim,
+            critic_num_blocks=critic_num_blocks,
+        )
+        if net_arch is not None:
+            given = [name for name, value in heads.items() if value is not None]
+            if given:
+                raise ValueError(
+                    f"Pass either net_arch={net_arch!r} or {', '.join(given)}, not both: net_arch sets the widths and "
+                    "residual blocks of both heads."
+                )
+            heads = net_arch_to_heads(net_arch)
+        heads = {name: PAPER_HEADS[name] if value is None else value for name, value in heads.items()}
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"VSimbaPolicy needs a continuous Box action space, got {action_space}.")
         if optimizer_kwargs is None:
@@ -428,22 +606,45 @@ class VSimbaPolicy(BasePolicy):
             squash_output=True,
             normalize_images=normalize_images,
         )
-        self.actor_kwargs = dict(hidden_dim=actor_hidden_dim, num_blocks=actor_num_blocks)
+        self.activation_fn, self.use_sde = activation_fn, use_sde
+        self.share_features_extractor = share_features_extractor
+        #: The heads as SB3's ``net_arch`` (resolved: ``dict(pi=[128], qf=[512, 512])`` for the paper's).
+        self.net_arch = dict(
+            pi=[heads["actor_hidden_dim"]] * heads["actor_num_blocks"],
+            qf=[heads["critic_hidden_dim"]] * heads["critic_num_blocks"],
+        )
+        self.actor_kwargs = dict(
+            hidden_dim=heads["actor_hidden_dim"],
+            num_blocks=heads["actor_num_blocks"],
+            activation_fn=activation_fn,
+            share_features_extractor=share_features_extractor,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+        )
         self.q_networks_kwargs = dict(
             n_critics=n_critics,
             critic_type=critic_type,
             n_atoms=n_atoms,
             v_min=v_min,
             v_max=v_max,
-            hidden_dim=critic_hidden_dim,
-            num_blocks=critic_num_blocks,
+            hidden_dim=heads["critic_hidden_dim"],
+            num_blocks=heads["critic_num_blocks"],
             action_embed_dim=action_embed_dim,
+            activation_fn=activation_fn,
         )
         self._build(lr_schedule)
+        if use_sde and not getattr(self.actor, "use_sde", False):
+            raise ValueError(f"{type(self).__name__}'s actor does not support gSDE: pass use_sde=False.")
 
     def _build(self, lr_schedule: Schedule) -> None:
         encoder = self.make_features_extractor()
-        self.actor = self.make_actor(encoder).to(self.device)
+        actor_encoder = encoder
+        if not self.share_features_extractor:
+            actor_encoder = self.make_features_extractor()
+            share_running_statistics(actor_encoder, encoder)
+        self.actor = self.make_actor(actor_encoder).to(self.device)
         q_networks = self.make_q_networks(encoder.features_dim, get_action_dim(self.action_space))
         self.critic = VSimbaCritic(
             self.observation_space,
@@ -455,13 +656,21 @@ class VSimbaPolicy(BasePolicy):
         self.critic_target = copy.deepcopy(self.critic.q_networks)
         self.critic_target.requires_grad_(False)
         self.critic_target.train(False)
+        # SB3's code reads critic_target.features_extractor: here that is the online encoder, which the TD target
+        # reads (there is no target encoder). A plain attribute, not a submodule: the target's parameters stay the
+        # heads' alone.
+        self.critic_target.__dict__["features_extractor"] = encoder
         self.actor.optimizer = self.optimizer_class(self.actor_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         self.critic.optimizer = self.optimizer_class(
             self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )  # type: ignore[call-arg]
 
     def make_actor(self, encoder: BaseFeaturesExtractor) -> VSimbaActor:
-        """The actor on the shared encoder; comparison policies (``sb3_vsimba.baselines``) override it."""
+        """The actor on its encoder; comparison policies (``sb3_vsimba.baselines``) override it.
+
+        :param encoder: the actor's features extractor (the critic's, unless ``share_features_extractor=False``)
+        :return: the actor
+        """
         return VSimbaActor(
             self.observation_space,
             self.action_space,
@@ -475,18 +684,43 @@ class VSimbaPolicy(BasePolicy):
         )
 
     def make_q_networks(self, features_dim: int, action_dim: int) -> VSimbaQNetworks:
-        """The critic heads (the part with a target copy); comparison policies override it."""
+        """The critic heads (the part with a target copy); comparison policies override it.
+
+        :param features_dim: encoder output width
+        :param action_dim: action dimension
+        :return: the critic heads
+        """
         return VSimbaQNetworks(features_dim, action_dim, **self.q_networks_kwargs, **self.ablations)
 
     @property
     def encoder(self) -> BaseFeaturesExtractor:
-        """The features extractor shared by actor and critic."""
+        """The critic's features extractor, shared with the actor unless ``share_features_extractor=False``."""
         return self.critic.features_extractor
 
     def actor_parameters(self) -> list[nn.Parameter]:
-        """The actor's own parameters: everything of the actor except the shared encoder."""
+        """The actor's own parameters: everything of the actor except the critic's encoder (with
+        ``share_features_extractor=False`` the actor's own encoder is included)."""
         encoder_params = {id(p) for p in self.encoder.parameters()}
         return [p for p in self.actor.parameters() if id(p) not in encoder_params]
+
+    def actor_features(self, observations: PyTorchObs, critic_features: th.Tensor) -> th.Tensor:
+        """The actor's input for a batch whose critic-encoder features are ``critic_features``: those features
+        when the encoder is shared (the actor detaches them), else the actor's own encoder's (with gradient).
+
+        :param observations: the (augmented) observations the critic features were computed from
+        :param critic_features: the critic encoder's features of ``observations``
+        :return: the actor's input features
+        """
+        if self.share_features_extractor:
+            return critic_features
+        return self.actor.extract_features(observations, self.actor.features_extractor)
+
+    def reset_noise(self, batch_size: int = 1) -> None:
+        """Sample new gSDE exploration matrices (SB3's ``SACPolicy.reset_noise``).
+
+        :param batch_size: number of exploration matrices
+        """
+        self.actor.reset_noise(batch_size=batch_size)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -497,6 +731,12 @@ class VSimbaPolicy(BasePolicy):
             critic_hidden_dim=self.q_networks_kwargs["hidden_dim"],
             critic_num_blocks=self.q_networks_kwargs["num_blocks"],
             action_embed_dim=self.q_networks_kwargs["action_embed_dim"],
+            activation_fn=self.activation_fn,
+            use_sde=self.use_sde,
+            log_std_init=self.actor_kwargs["log_std_init"],
+            use_expln=self.actor_kwargs["use_expln"],
+            clip_mean=self.actor_kwargs["clip_mean"],
+            share_features_extractor=self.share_features_extractor,
             n_critics=self.q_networks_kwargs["n_critics"],
             critic_type=self.q_networks_kwargs["critic_type"],
             n_atoms=self.q_networks_kwargs["n_atoms"],

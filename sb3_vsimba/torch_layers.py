@@ -1,5 +1,5 @@
-"""Network building blocks of V-Simba (paper, section 4.3 "V-Simba Architecture"; spec, "Encoder" and
-"Predictor heads").
+"""Network building blocks of V-Simba (paper, section 4.3 "V-Simba Architecture"; docs/recipe.md, Encoder and
+Predictor heads).
 
 The encoder keeps its feature maps in ``channels_last`` memory format from the first convolution on. A
 LayerNorm over the channel axis is then a plain ``layer_norm`` over the last dimension of an NHWC *view*
@@ -26,17 +26,21 @@ import math
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim, is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-#: The constant appended before L2 normalisation (SimbaV2's "shift"); spec, "Predictor heads".
+#: The constant appended before L2 normalisation (SimbaV2's "shift"); docs/recipe.md, Predictor heads.
 SHIFT_CONSTANT = 3.0
 
 
 def orthogonal_init(module: nn.Module) -> None:
-    """Orthogonal weights (gain 1) and zero biases for every conv and linear layer (spec, "Encoder")."""
+    """Orthogonal weights (gain 1) and zero biases for every conv and linear layer (docs/recipe.md, Encoder).
+
+    :param module: a module, as ``nn.Module.apply`` passes it; other modules than ``Linear`` and ``Conv2d`` are left as
+        they are
+    """
     if isinstance(module, (nn.Linear, nn.Conv2d)):
         nn.init.orthogonal_(module.weight, gain=1.0)
         if module.bias is not None:
@@ -45,7 +49,14 @@ def orthogonal_init(module: nn.Module) -> None:
 
 def make_layer_norm(dim: int, use_layer_norm: bool = True, affine: bool = True, eps: float = 1e-6) -> nn.Module:
     """A ``LayerNorm`` over the last axis, or ``Identity`` for the paper's "No Normalization Layers" ablation
-    (Table 1 (a)); ``affine=False`` is the "LN w/o gamma, beta" ablation (Table 1 (c))."""
+    (Table 1 (a)); ``affine=False`` is the "LN w/o gamma, beta" ablation (Table 1 (c)).
+
+    :param dim: size of the normalised last axis
+    :param use_layer_norm: ``False`` returns ``Identity``
+    :param affine: learnable scale and bias
+    :param eps: numerical epsilon (1e-6, docs/recipe.md, Encoder)
+    :return: the normalisation module
+    """
     if not use_layer_norm:
         return nn.Identity()
     return nn.LayerNorm(dim, eps=eps, elementwise_affine=affine)
@@ -59,7 +70,7 @@ class ChannelLayerNorm(nn.Module):
 
     :param num_channels: number of channels ``C``
     :param affine: learnable per-channel scale and bias
-    :param eps: numerical epsilon (1e-6, spec)
+    :param eps: numerical epsilon (1e-6, docs/recipe.md, Encoder)
     """
 
     def __init__(self, num_channels: int, affine: bool = True, eps: float = 1e-6):
@@ -71,7 +82,13 @@ class ChannelLayerNorm(nn.Module):
 
 
 def make_channel_norm(num_channels: int, use_layer_norm: bool = True, affine: bool = True) -> nn.Module:
-    """:class:`ChannelLayerNorm`, or ``Identity`` when normalisation layers are ablated."""
+    """:class:`ChannelLayerNorm`, or ``Identity`` when normalisation layers are ablated.
+
+    :param num_channels: number of channels ``C``
+    :param use_layer_norm: ``False`` returns ``Identity`` (Table 1 (a))
+    :param affine: learnable per-channel scale and bias (Table 1 (c) sets False)
+    :return: the normalisation module
+    """
     return ChannelLayerNorm(num_channels, affine=affine) if use_layer_norm else nn.Identity()
 
 
@@ -116,7 +133,12 @@ class VSimbaConvBlock(nn.Module):
 
 
 def encoder_output_size(size: int, num_blocks: int) -> int:
-    """Spatial size after the stem (stride-2 conv, then max-pool) and ``num_blocks`` max-pooling blocks."""
+    """Spatial size after the stem (stride-2 conv, then max-pool) and ``num_blocks`` max-pooling blocks.
+
+    :param size: input height or width in pixels
+    :param num_blocks: number of encoder blocks
+    :return: the output height or width (0 when the input is too small)
+    """
     size = (size + 1) // 2  # 3x3 conv, stride 2, padding 1
     for _ in range(num_blocks + 1):  # the stem's pool, then one per block
         size //= 2
@@ -161,7 +183,12 @@ class AddOnEdges(th.autograd.Function):
 
 def padded_edges(size: int, out_size: int) -> list[slice]:
     """The output rows (or columns) of a 3x3, stride-2, padding-1 convolution over ``size`` input rows that read
-    the zero padding: the first, and the last when ``size`` is odd."""
+    the zero padding: the first, and the last when ``size`` is odd.
+
+    :param size: input rows (or columns)
+    :param out_size: output rows (or columns) of the convolution
+    :return: one slice per edge row (or column)
+    """
     edges = [slice(0, 1)]
     if 2 * (out_size - 1) + 1 >= size:
         edges.append(slice(out_size - 1, out_size))
@@ -169,7 +196,7 @@ def padded_edges(size: int, out_size: int) -> list[slice]:
 
 
 class VSimbaEncoder(BaseFeaturesExtractor):
-    """The V-Simba image encoder (paper, section 4.3 and Figure 3; spec, "Encoder").
+    """The V-Simba image encoder (paper, section 4.3 and Figure 3; docs/recipe.md, Encoder).
 
     ``x / 255 - 0.5`` -> channel LayerNorm -> Conv3x3/2 (C -> 32) -> channel LayerNorm -> MaxPool 2x2/2 ->
     ``num_blocks`` x :class:`VSimbaConvBlock` -> flatten. For ``(9, 84, 84)`` input: 84 -> 42 -> 21 -> 10 -> 5,
@@ -194,6 +221,9 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     :param use_residual: keep the blocks' skip connections (Table 1 (d) sets False)
     :param normalized_image: the observations are already scaled floats (set by the policy from
         ``normalize_images=False``)
+    :param features_dim: output width (SB3's ``features_extractor_kwargs=dict(features_dim=N)``). ``None`` or the
+        natural size (``hidden_channels`` times the final map's area) keeps the paper's encoder; another value adds
+        ``Linear(natural -> N)`` and a LayerNorm after the flatten, which is not the paper's architecture
     """
 
     def __init__(
@@ -207,6 +237,7 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         normalized_image: bool = False,
+        features_dim: int | None = None,
     ):
         check_image_space(observation_space, normalized_image)
         n_channels, height, width = observation_space.shape
@@ -218,7 +249,10 @@ class VSimbaEncoder(BaseFeaturesExtractor):
                 f"(the feature map would be {out_h}x{out_w}); height and width must be at least {min_size}. "
                 "Render larger images (the paper uses 84x84) or pass fewer `num_blocks`."
             )
-        super().__init__(observation_space, features_dim=hidden_channels * out_h * out_w)
+        natural_dim = hidden_channels * out_h * out_w
+        if features_dim is not None and features_dim < 1:
+            raise ValueError(f"VSimbaEncoder: features_dim must be a positive int or None, got {features_dim}.")
+        super().__init__(observation_space, features_dim=features_dim or natural_dim)
         self.offset = 0.0 if normalized_image else 0.5
         use_input_norm = use_layer_norm and input_normalization
         self.input_norm = make_channel_norm(n_channels, use_input_norm, layer_norm_affine)
@@ -231,6 +265,12 @@ class VSimbaEncoder(BaseFeaturesExtractor):
                 for _ in range(num_blocks)
             )
         )
+        self.projection: nn.Module | None = None
+        if self.features_dim != natural_dim:
+            self.projection = nn.Sequential(
+                nn.Linear(natural_dim, self.features_dim),
+                make_layer_norm(self.features_dim, use_layer_norm, layer_norm_affine),
+            )
         self.apply(orthogonal_init)
         # Elements per sample of the largest map: the input, the stem's output or the first block's expansion.
         stem_h, stem_w = (height + 1) // 2, (width + 1) // 2
@@ -241,12 +281,11 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     scales_uint8_images = True
     #: On the CPU, a batch goes through the encoder in chunks whose largest feature map takes at most this many
     #: bytes (0: whole batches). glibc hands freed blocks above 32 MB back to the OS, so batch-sized maps (65 MB at
-    #: batch 256) would be page-faulted in afresh at every call; chunk-sized ones are recycled. Measured per
-    #: update (benchmarks/README.md, idle 2-core CPU): 1 thread 1.24 -> 1.02 s of CPU, 2 threads 709 -> 513 ms
-    #: wall. On an oversubscribed CPU with OpenMP's default spinning waits the extra parallel regions cost more
-    #: than that (3.2 -> 6.0 s at 2 threads, load average 8; ``OMP_WAIT_POLICY=PASSIVE`` fixes it), and where the
-    #: allocator keeps freed memory anyway (``MALLOC_MMAP_MAX_=0``) chunks cost about 3%: set 0 there. The samples
-    #: are independent: same result.
+    #: batch 256) would be page-faulted in afresh at every call; chunk-sized ones are recycled. The extra parallel
+    #: regions cost more than that on an oversubscribed CPU with OpenMP's default spinning waits
+    #: (``OMP_WAIT_POLICY=PASSIVE`` fixes it), and where the allocator keeps freed memory anyway
+    #: (``MALLOC_MMAP_MAX_=0``) chunks do not pay: set 0 there. Timings by chunk size, thread count and allocator:
+    #: benchmarks/README.md, "What makes (a) fast". The samples are independent: same result.
     cpu_chunk_bytes = 16 * 2**20
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
@@ -271,7 +310,8 @@ class VSimbaEncoder(BaseFeaturesExtractor):
             x = self.stem(x / 255.0 - self.offset if raw else x - self.offset)
         x = self.blocks(self.stem_pool(self.stem_norm(x)))
         # Flatten in (C, H, W) order, as a channel-first implementation would.
-        return x.flatten(1)
+        x = x.flatten(1)
+        return x if self.projection is None else self.projection(x)
 
     def _normalized_stem(self, x: th.Tensor, scale: float) -> th.Tensor:
         """``stem(input_norm(x / scale - offset))`` computed with the input LayerNorm's affine folded into the stem
@@ -296,17 +336,27 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         return AddOnEdges.apply(out, edges, rows, cols)
 
 
+class ImageSpaceError(ValueError, AssertionError):
+    """A space an image encoder cannot read: a ``ValueError``, and an ``AssertionError`` as SB3's ``NatureCNN``
+    raises for the same spaces (code written for SB3, its tests included, catches that)."""
+
+
 def check_image_space(observation_space: spaces.Space, normalized_image: bool = False) -> None:
     """Raise a ``ValueError`` that names the problem and the fix unless ``observation_space`` is a
-    channel-first image the V-Simba encoder can read."""
+    channel-first image the V-Simba encoder can read (:class:`ImageSpaceError` where SB3's ``NatureCNN`` would
+    fail its assertion).
+
+    :param observation_space: the space to check
+    :param normalized_image: the images are already scaled floats (``normalize_images=False``)
+    """
     if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 3:
-        raise ValueError(
+        raise ImageSpaceError(
             f"VSimbaEncoder needs image observations of shape (C, H, W), got {observation_space}. "
             "For vector observations use 'MlpPolicy'; for pixels wrap the env with "
             "sb3_vsimba.vec_env.VecPixelObservation or use sb3_vsimba.make_vsimba_env."
         )
     if not is_image_space(observation_space, check_channels=False, normalized_image=normalized_image):
-        raise ValueError(
+        raise ImageSpaceError(
             f"VSimbaEncoder expects uint8 images with bounds [0, 255], got dtype {observation_space.dtype} with "
             f"bounds [{np.min(observation_space.low)}, {np.max(observation_space.high)}]. If the images are already "
             "scaled floats, pass policy_kwargs=dict(normalize_images=False); otherwise emit uint8 frames."
@@ -320,13 +370,14 @@ def check_image_space(observation_space: spaces.Space, normalized_image: bool = 
 
 
 class ResidualMLPBlock(nn.Module):
-    """Pre-LN residual MLP block ``x + Linear(4h -> h)(ReLU(Linear(h -> 4h)(LN(x))))`` (Simba; spec,
-    "Predictor heads").
+    """Pre-LN residual MLP block ``x + Linear(4h -> h)(ReLU(Linear(h -> 4h)(LN(x))))`` (Simba;
+    docs/recipe.md, Predictor heads).
 
     :param hidden_dim: width ``h``
     :param use_layer_norm: keep the LayerNorm (Table 1 (a))
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connection (Table 1 (d))
+    :param activation_fn: the activation between the two linear layers (ReLU in the paper)
     """
 
     def __init__(
@@ -335,12 +386,13 @@ class ResidualMLPBlock(nn.Module):
         use_layer_norm: bool = True,
         layer_norm_affine: bool = True,
         use_residual: bool = True,
+        activation_fn: type[nn.Module] = nn.ReLU,
     ):
         super().__init__()
         self.use_residual = use_residual
         self.norm = make_layer_norm(hidden_dim, use_layer_norm, layer_norm_affine)
         self.fc1 = nn.Linear(hidden_dim, 4 * hidden_dim)
-        self.act = nn.ReLU()
+        self.act = activation_fn()
         self.fc2 = nn.Linear(4 * hidden_dim, hidden_dim)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
@@ -358,6 +410,7 @@ class ResidualMLP(nn.Sequential):
     :param use_layer_norm: keep the LayerNorms (Table 1 (a))
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connections (Table 1 (d))
+    :param activation_fn: the blocks' activation (ReLU in the paper; SB3's ``activation_fn``)
     """
 
     def __init__(
@@ -368,19 +421,29 @@ class ResidualMLP(nn.Sequential):
         use_layer_norm: bool = True,
         layer_norm_affine: bool = True,
         use_residual: bool = True,
+        activation_fn: type[nn.Module] = nn.ReLU,
     ):
         super().__init__(
             nn.Linear(input_dim, hidden_dim),
             make_layer_norm(hidden_dim, use_layer_norm, layer_norm_affine),
-            *(ResidualMLPBlock(hidden_dim, use_layer_norm, layer_norm_affine, use_residual) for _ in range(num_blocks)),
+            *(
+                ResidualMLPBlock(hidden_dim, use_layer_norm, layer_norm_affine, use_residual, activation_fn)
+                for _ in range(num_blocks)
+            ),
             make_layer_norm(hidden_dim, use_layer_norm, layer_norm_affine),
         )
         self.output_dim = hidden_dim
 
 
 def shift_and_l2_normalize(x: th.Tensor, shift: float = SHIFT_CONSTANT, eps: float = 1e-8) -> th.Tensor:
-    """Append the constant ``shift`` and project onto the unit sphere (SimbaV2's input embedding; spec,
-    "Predictor heads"): the norm of the result is 1 and the direction still encodes the input's magnitude."""
+    """Append the constant ``shift`` and project onto the unit sphere (SimbaV2's input embedding; docs/recipe.md,
+    Predictor heads): the norm of the result is 1 and the direction still encodes the input's magnitude.
+
+    :param x: ``(..., D)`` inputs
+    :param shift: the appended constant (3.0)
+    :param eps: floor of the norm
+    :return: ``(..., D + 1)`` unit-norm vectors
+    """
     x = th.cat([x, th.full_like(x[..., :1], shift)], dim=-1)
     return x / th.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(eps)
 
@@ -443,7 +506,10 @@ class SimbaStateExtractor(BaseFeaturesExtractor):
         self.normalizer = RunningObsNormalizer(dim)
 
     def update_statistics(self, observations: th.Tensor) -> None:
-        """Feed newly collected observations ``(B, *shape)`` to the running statistics."""
+        """Feed newly collected observations to the running statistics.
+
+        :param observations: ``(B, *shape)`` observations
+        """
         self.normalizer.update(observations.float().flatten(1))
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
@@ -462,6 +528,9 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
     :param normalized_image: image keys hold already-scaled floats
     :param encoder_kwargs: keyword arguments of each :class:`VSimbaEncoder`
     :param input_normalization: forwarded to the encoders and the vector extractor (Table 1 (b))
+    :param cnn_output_dim: output width of each image encoder, as for SB3's ``CombinedExtractor``; ``None`` (the
+        paper) keeps their natural size, another value projects each to it (:class:`VSimbaEncoder`'s
+        ``features_dim``)
     """
 
     def __init__(
@@ -469,6 +538,7 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         observation_space: spaces.Dict,
         normalized_image: bool = False,
         input_normalization: bool = True,
+        cnn_output_dim: int | None = None,
         **encoder_kwargs,
     ):
         if not isinstance(observation_space, spaces.Dict):
@@ -480,11 +550,13 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
                 observation_space[key],
                 normalized_image=normalized_image,
                 input_normalization=input_normalization,
+                features_dim=cnn_output_dim,
                 **encoder_kwargs,
             )
             for key in image_keys
         }
-        vector_dim = sum(math.prod(observation_space[k].shape) for k in vector_keys)
+        # SB3's preprocessing one-hot encodes Discrete keys before the extractor: their width is the flattened one.
+        vector_dim = sum(get_flattened_obs_dim(observation_space[k]) for k in vector_keys)
         vector_space = spaces.Box(-np.inf, np.inf, (vector_dim,), np.float32)
         vector = SimbaStateExtractor(vector_space, input_normalization) if vector_keys else None
         features_dim = sum(e.features_dim for e in encoders.values()) + (vector.features_dim if vector else 0)
@@ -497,9 +569,15 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         return th.cat([observations[k].float().flatten(1) for k in self.vector_keys], dim=1)
 
     def update_statistics(self, observations: dict[str, th.Tensor]) -> None:
-        """Feed newly collected observations to the vector keys' running statistics."""
+        """Feed newly collected observations to the vector keys' running statistics, preprocessed as SB3 preprocesses
+        them for the forward pass (``Discrete`` keys one-hot encoded).
+
+        :param observations: a batch of ``Dict`` observations
+        """
         if self.vector is not None:
-            self.vector.update_statistics(self._vector_input(observations))
+            spaces_ = self._observation_space.spaces  # type: ignore[attr-defined]
+            processed = {k: preprocess_obs(observations[k], spaces_[k]) for k in self.vector_keys}
+            self.vector.update_statistics(self._vector_input(processed))
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         parts = [self.encoders[k](observations[k]) for k in self.image_keys]

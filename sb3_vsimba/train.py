@@ -21,6 +21,7 @@ for SBX (``rl_zoo3.ALGOS[name] = cls``), plus its Optuna sampler tables and the 
 """
 
 import argparse
+import importlib
 import sys
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -28,6 +29,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import rl_zoo3
 import rl_zoo3.train
 import yaml
@@ -51,6 +53,8 @@ from sb3_vsimba.checkpoints import (
 )
 from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
+from sb3_vsimba.envs.registration import NAMESPACE, unknown_name_error
+from sb3_vsimba.errors import InputNotFoundError, InvalidValueError
 from sb3_vsimba.hyperparams_opt import convert_vsimba_sac_params, sample_vsimba_sac_params
 from sb3_vsimba.vec_env import VecReturnScaling
 from sb3_vsimba.vsimba_sac import VSimbaSAC
@@ -58,8 +62,21 @@ from sb3_vsimba.vsimba_sac import VSimbaSAC
 #: The name of VSimbaSAC in rl-zoo3 (``--algo vsimba_sac``).
 ALGO = "vsimba_sac"
 
-#: This repository's rl-zoo3 configuration folder, one YAML per algorithm.
-ZOO_HYPERPARAMS = Path(__file__).resolve().parent.parent / "zoo_hyperparams"
+
+def _zoo_hyperparams_dir() -> Path:
+    """The folder of this package's rl-zoo3 YAML files.
+
+    ``zoo_hyperparams/`` sits at the top of the repository, where users edit it; ``setup.cfg`` installs a copy of it as
+    ``sb3_vsimba/zoo_hyperparams/`` (the wheel's layout). An editable install or a plain checkout has no copy and reads
+    the folder beside ``sb3_vsimba/``.
+    """
+    package = Path(__file__).resolve().parent
+    installed = package / "zoo_hyperparams"
+    return installed if installed.is_dir() else package.parent / "zoo_hyperparams"
+
+
+#: This package's rl-zoo3 configuration folder, one YAML per algorithm (``zoo_hyperparams/`` of the repository).
+ZOO_HYPERPARAMS = _zoo_hyperparams_dir()
 
 #: The small DMC tasks that a CPU user tries first (issue 8), configured beside the paper's 29 tasks.
 DEMO_TASKS: tuple[str, ...] = tuple(
@@ -75,6 +92,9 @@ LONG_RUN_STEPS = 100_000
 
 #: Agent steps between checkpoints by default (about half an hour of a paper run on a GPU).
 DEFAULT_CHECKPOINT_FREQ = 50_000
+
+#: The program name in usage and error messages.
+PROG = "sb3-vsimba train"
 
 #: Arguments put before the user's, which therefore override them (argparse keeps an option's last value).
 DEFAULT_ARGS: tuple[str, ...] = ("--algo", ALGO, "--eval-episodes", "10")
@@ -98,9 +118,9 @@ def default_config(algo: str, env_id: str) -> str | None:
             if env_id in (yaml.safe_load(file) or {}) or not _zoo_has_config(algo):
                 return str(ours)
     elif not _zoo_has_config(algo):
-        raise FileNotFoundError(
-            f"No hyperparameters for --algo {algo}: {ours} does not exist (sb3-vsimba reads zoo_hyperparams/ of its "
-            "source checkout). Pass the YAML file with -conf PATH."
+        raise InputNotFoundError(
+            f"No hyperparameters for --algo {algo}: neither {ours} nor rl-zoo3's hyperparams/{algo}.yml exists. "
+            "Pass the YAML file with -conf PATH."
         )
     return None
 
@@ -113,13 +133,16 @@ class VSimbaExperimentManager(ExperimentManager):
     is a single unstacked frame, not the stack the policy saw. For a ``vsimba/...`` id this manager builds instead
     ``make_vsimba_env``'s order: pixels, action repeat and time limit per env, ``Monitor`` (the run folder's
     ``*.monitor.csv``), frame stack with the suite's reset padding, then :class:`~sb3_vsimba.vec_env.VecReturnScaling`
-    outermost, so the buffer stores uint8 stacks and raw rewards and the spec's scale is applied at sampling.
+    outermost, so the buffer stores uint8 stacks and raw rewards and the reward scale is applied at sampling
+    (docs/recipe.md, Environment pipeline and Reward scaling).
 
     Extra YAML keys for ``vsimba/...`` ids:
 
-    - ``reward_scaling`` (default true): the spec's ``VecReturnScaling``, with the model's discount; its
+    - ``reward_scaling`` (default true): the paper's ``VecReturnScaling``, with the model's discount; its
       statistics are saved as ``vecnormalize.pkl`` (rl-zoo's name) and reloaded by ``-i`` to continue training.
-      rl-zoo's ``normalize`` is refused (it would sit below the frame stack);
+      rl-zoo's ``normalize`` is refused (it would sit below the frame stack). ``reward_scaling: false`` for
+      ``vsimba_sac`` also passes ``reward_scaling=False`` to the model (Table 1 (g): no scaling at all; otherwise
+      ``VSimbaSAC`` would scale the raw rewards itself);
     - ``gamma`` may be left out: it is then the suite's heuristic discount (paper Table 3), written to the run's
       ``config.yml``;
     - ``frame_stack`` (rl-zoo's key) is the number of stacked frames (the paper's 3);
@@ -136,6 +159,7 @@ class VSimbaExperimentManager(ExperimentManager):
         checkpoint_freq: int | None = None,
         keep_checkpoints: int = 2,
         resume: str | None = None,
+        overlap_env: bool = False,
         **kwargs: Any,
     ) -> None:
         """rl-zoo3's arguments, plus:
@@ -144,6 +168,8 @@ class VSimbaExperimentManager(ExperimentManager):
             for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
         :param keep_checkpoints: checkpoints kept
         :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
+        :param overlap_env: ``VSimbaSAC(overlap_env=True)``: env steps overlapped with the updates (with
+            ``--vec-env subproc``; docs/guide/speed.md)
         """
         super().__init__(*args, **kwargs)
         if kwargs.get("config") is None:
@@ -154,12 +180,16 @@ class VSimbaExperimentManager(ExperimentManager):
         self.gamma: float | None = None
         self.checkpoint_freq = checkpoint_freq
         self.keep_checkpoints = keep_checkpoints
+        self.overlap_env = overlap_env
         self._resume_from: Checkpoint | None = None
         self._resume_state: dict[str, Any] | None = None
         if resume is not None:
             if self.continue_training:
-                raise ValueError("Pass either --resume RUN_DIR (a checkpointed run) or -i MODEL.zip, not both")
-            checkpoint = latest_checkpoint(Path(resume) / "checkpoints")
+                raise InvalidValueError("Pass either --resume RUN_DIR (a checkpointed run) or -i MODEL.zip, not both")
+            try:
+                checkpoint = latest_checkpoint(Path(resume) / "checkpoints")
+            except FileNotFoundError as error:  # no such run folder, or no complete checkpoint in it
+                raise InputNotFoundError(f"--resume {resume}: {error}") from error
             self.save_path = str(resume)
             self.params_path = f"{self.save_path}/{self.env_name}"
             # rl-zoo's "continue training" path builds the envs and calls _load_pretrained_agent.
@@ -188,9 +218,17 @@ class VSimbaExperimentManager(ExperimentManager):
         self, hyperparams: dict[str, Any]
     ) -> tuple[dict[str, Any], Callable | None, list[BaseCallback], Callable | None]:
         env_id = self.env_name.gym_id
+        explicit_scaling = "reward_scaling" in hyperparams
         reward_scaling = hyperparams.pop("reward_scaling", self.is_vsimba_env)
+        if explicit_scaling and not reward_scaling and self.algo == ALGO:
+            # Table 1 (g): no scaling at all, neither the env's VecReturnScaling nor VSimbaSAC's own default one.
+            hyperparams["reward_scaling"] = False
+        if self.overlap_env:
+            if self.algo != ALGO:
+                raise InvalidValueError(f"--overlap-env is an option of {ALGO} (VSimbaSAC), not of {self.algo}")
+            hyperparams["overlap_env"] = True
         if reward_scaling and not self.is_vsimba_env:
-            raise ValueError(
+            raise InvalidValueError(
                 f"reward_scaling is the V-Simba pipeline's VecReturnScaling, for vsimba/... ids only; {env_id} is "
                 "built by rl-zoo: use its `normalize` key instead."
             )
@@ -204,13 +242,13 @@ class VSimbaExperimentManager(ExperimentManager):
             self.eval_env_kwargs = self.env_kwargs
         if self.is_vsimba_env:
             if self.normalize:
-                raise ValueError(
+                raise InvalidValueError(
                     f"`normalize` would put a VecNormalize below the frame stack of {env_id}, so the replay buffer "
-                    "would store single frames. Remove it and use `reward_scaling: true` (the spec's scaler, above "
+                    "would store single frames. Remove it and use `reward_scaling: true` (the paper's scaler, above "
                     "the frame stack)."
                 )
             if env_wrapper is not None:
-                raise ValueError(
+                raise InvalidValueError(
                     f"`env_wrapper` is not supported for {env_id}: make_vsimba_env builds its per-env wrappers. "
                     "Use `vec_env_wrapper` (applied above the frame stack, below reward scaling)."
                 )
@@ -318,7 +356,10 @@ class VSimbaExperimentManager(ExperimentManager):
         return model
 
     def learn(self, model: BaseAlgorithm) -> None:
-        """rl-zoo3's ``learn``; a resumed run continues its x-axis (``reset_num_timesteps=False``) to ``-n`` steps."""
+        """rl-zoo3's ``learn``; a resumed run continues its x-axis (``reset_num_timesteps=False``) to ``-n`` steps.
+
+        :param model: the model to train
+        """
         if self._resume_state is None:
             super().learn(model)
             return
@@ -358,23 +399,65 @@ def register() -> None:
     rl_zoo3.train.ExperimentManager = VSimbaExperimentManager
 
 
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an int of at least ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an int >= {minimum}, got {text!r}")
+        return value
+
+    return parse
+
+
+def check_env_id(argv: Sequence[str]) -> None:
+    """Raise for an ``--env`` that gymnasium does not know, before rl-zoo3 starts (which raises a plain ``ValueError``).
+
+    :param argv: the ``train`` command line; its ``--gym-packages`` are imported first, as rl-zoo3 does, since they
+        may register the id
+    :raises InvalidValueError: naming the closest known ids
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--env")
+    parser.add_argument("--gym-packages", nargs="+", default=[])
+    known, _ = parser.parse_known_args(argv)
+    for module in known.gym_packages:
+        importlib.import_module(module)
+    if known.env is None or known.env in gym.registry:
+        return
+    if known.env.startswith(f"{NAMESPACE}/"):
+        raise unknown_name_error("V-Simba env id", known.env, ENV_IDS)
+    raise unknown_name_error("gymnasium env id", known.env, gym.registry)
+
+
 def train(argv: Sequence[str] | None = None) -> None:
     """Run rl-zoo3's trainer with V-Simba registered and :data:`DEFAULT_ARGS` in front of ``argv``.
 
     :param argv: command-line arguments (``sys.argv[1:]`` when ``None``), e.g.
         ``["--env", "vsimba/dmc-cheetah-run-v0", "--seed", "0"]``
+    :raises InvalidValueError: for an unknown ``--env``
     """
     register()
-    ours = argparse.ArgumentParser(add_help=False)
-    ours.add_argument("--checkpoint-freq", type=int, help="agent steps between checkpoints (0: none)")
-    ours.add_argument("--keep-checkpoints", type=int, default=2, help="checkpoints kept")
+    ours = argparse.ArgumentParser(prog=PROG, add_help=False)
+    ours.add_argument("--checkpoint-freq", type=_int_at_least(0), help="agent steps between checkpoints (0: none)")
+    ours.add_argument("--keep-checkpoints", type=_int_at_least(1), default=2, help="checkpoints kept")
     ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
+    ours.add_argument(
+        "--overlap-env", action="store_true", help="step the envs while the update runs (with --vec-env subproc)"
+    )
     options, user_args = ours.parse_known_args(list(sys.argv[1:] if argv is None else argv))
     if "-h" in user_args or "--help" in user_args:
         ours.print_help()
+    else:
+        check_env_id(user_args)
     saved_argv = sys.argv
-    # rl_zoo3.train.train() parses sys.argv itself, and instantiates rl_zoo3.train.ExperimentManager.
-    sys.argv = [saved_argv[0] if saved_argv else "sb3-vsimba", *DEFAULT_ARGS, *user_args]
+    # rl_zoo3.train.train() parses sys.argv itself (its program name is sys.argv[0]'s), and instantiates
+    # rl_zoo3.train.ExperimentManager.
+    sys.argv = [PROG, *DEFAULT_ARGS, *user_args]
     rl_zoo3.train.ExperimentManager = partial(VSimbaExperimentManager, **vars(options))
     try:
         rl_zoo3.train.train()
@@ -384,4 +467,6 @@ def train(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    train()
+    from sb3_vsimba.cli import main  # `sb3-vsimba train`, with its one-line user errors
+
+    main(["train", *sys.argv[1:]])

@@ -75,12 +75,12 @@ class VecPaddedFrameStack(VecFrameStack):
     """SB3's channel-first ``VecFrameStack`` with the reset padding chosen per suite.
 
     Frames are stacked frame-major, oldest first: ``(3, 84, 84)`` frames give ``(9, 84, 84)``. At a
-    reset, SB3 fills the older slots with zeros, which is the spec's padding for Meta-World; DMC's
-    is copies of the reset frame (DrQ-v2), which SB3's ``VecFrameStack`` has no option for, hence
+    reset, SB3 fills the older slots with zeros, which is the padding for Meta-World; DMC's is copies of the reset
+    frame (DrQ-v2; docs/recipe.md, Environment pipeline), which SB3's ``VecFrameStack`` has no option for, hence
     this subclass. ``info["terminal_observation"]`` is the stack SB3 builds, unchanged.
 
     :param venv: a VecEnv of channel-first frames
-    :param n_stack: frames per observation (spec: 3)
+    :param n_stack: frames per observation (3 in the paper, Appendix E)
     :param padding: ``"reset"`` (copies of the reset frame) or ``"zeros"`` (SB3's behaviour)
     """
 
@@ -88,7 +88,7 @@ class VecPaddedFrameStack(VecFrameStack):
         if padding not in ("reset", "zeros"):
             raise ValueError(f"padding must be 'reset' (copies of the reset frame) or 'zeros', got {padding!r}")
         if isinstance(n_stack, bool) or not isinstance(n_stack, (int, np.integer)) or n_stack < 1:
-            raise ValueError(f"n_stack must be a positive int (spec: 3), got {n_stack!r}")
+            raise ValueError(f"n_stack must be a positive int (the paper uses 3), got {n_stack!r}")
         space = venv.observation_space
         if is_image_space(space, check_channels=False) and not is_image_space_channels_first(space):  # type: ignore[arg-type]
             raise ValueError(
@@ -123,7 +123,7 @@ class ReturnStatistics(RunningMeanStd):
     Keeping the maximum inside the statistics object means that whatever SB3 does with
     ``VecNormalize.ret_rms`` (pickling, ``sync_envs_normalization`` to an evaluation env) carries it.
 
-    :param epsilon: initial count of the running statistics (spec: Welford with count 1e-4)
+    :param epsilon: initial count of the running statistics (docs/recipe.md, Reward scaling: 1e-4)
     """
 
     def __init__(self, epsilon: float = 1e-4) -> None:
@@ -144,13 +144,86 @@ class ReturnStatistics(RunningMeanStd):
         return new
 
 
+def _return_scale(ret_rms: ReturnStatistics, epsilon: float, support_bound: float) -> float:
+    """The reward divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)`` (docs/recipe.md, Reward scaling;
+    SimbaV2): it keeps a scaled return within the critic's support.
+
+    :param ret_rms: running statistics of the discounted return G
+    :param epsilon: added to ``var_G`` under the square root
+    :param support_bound: the critic's support bound
+    :return: the divisor
+    """
+    return max(float(np.sqrt(ret_rms.var + epsilon)), ret_rms.abs_max / support_bound)
+
+
+def _scale_rewards(reward: np.ndarray, scale: float) -> np.ndarray:
+    """Divide rewards by ``scale`` in float64 and return float32: NumPy would cast the divisor to a float32 reward's
+    dtype, where a scale above 3.4e38 is inf (and every scaled reward 0).
+
+    :param reward: rewards of any float dtype
+    :param scale: the divisor
+    :return: the scaled rewards, float32
+    """
+    return (np.asarray(reward, dtype=np.float64) / scale).astype(np.float32)
+
+
+def _check_scaling_parameters(gamma: float, epsilon: float, support_bound: float) -> None:
+    """Refuse a discount outside [0, 1] and a non-positive epsilon or support bound.
+
+    :param gamma: discount of the return
+    :param epsilon: added to the return variance
+    :param support_bound: the critic's support bound
+    :raises ValueError: naming the value out of range
+    """
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    if epsilon <= 0.0 or support_bound <= 0.0:
+        raise ValueError(f"epsilon and support_bound must be positive, got {epsilon} and {support_bound}")
+
+
+def _update_return_statistics(
+    ret_rms: ReturnStatistics, returns: np.ndarray, reward: np.ndarray, gamma: float, where: str
+) -> tuple[ReturnStatistics, np.ndarray]:
+    """One step of the return statistics: ``G <- gamma * G + r`` per env (``returns`` already zeroed where an
+    episode starts) and G's running mean, variance and maximum, as ``VecNormalize._update_reward`` computes them.
+
+    Non-finite rewards, or rewards whose return overflows ``var_G`` (computed from ``G^2``), are refused with a
+    ``ValueError`` and change nothing: the statistics scale every later sample, so one NaN would silently spoil the
+    rest of the run.
+
+    :param ret_rms: the statistics before this step (not modified)
+    :param returns: G per env before this step
+    :param reward: one reward per env
+    :param gamma: discount of G
+    :param where: who updates them, for the messages
+    :return: the statistics and G after this step
+    """
+    if not np.isfinite(reward).all():
+        env = int(np.flatnonzero(~np.isfinite(reward))[0])
+        raise ValueError(
+            f"{where} got the reward {reward[env]} from env {env}: rewards must be finite. "
+            "make_vsimba_env(..., check_nan=True) (SB3's VecCheckNan) reports where a NaN first appears."
+        )
+    new_rms = ret_rms.copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        new_returns = returns * gamma + reward
+        new_rms.update(new_returns)
+    if not (np.isfinite(new_rms.var) and np.isfinite(new_rms.mean) and np.isfinite(new_returns).all()):
+        raise ValueError(
+            f"The rewards {np.asarray(reward).tolist()} overflow the return statistics "
+            f"(|G| = {float(np.max(np.abs(new_returns))):.3g}, var_G is computed from G^2): rescale the env's "
+            "rewards so that |G| stays well below 1e150."
+        )
+    return new_rms, new_returns
+
+
 class VecReturnScaling(VecNormalize):
-    """The spec's reward scaling, as a ``VecNormalize`` that leaves observations untouched.
+    """The reward scaling of docs/recipe.md, Reward scaling, as a ``VecNormalize`` that leaves observations untouched.
 
     Per env ``G <- gamma * (1 - done_prev) * G + r`` on every collected transition; G's running
     variance (Welford, count starting at 1e-4) and ``G_abs_max = max |G|`` are shared by the envs;
-    a reward is scaled as ``r / max(sqrt(var_G + epsilon), G_abs_max / support_bound)`` (spec,
-    "Data"; SimbaV2). SB3's ``VecNormalize`` already updates G in that order (it zeroes G after a
+    a reward is scaled as ``r / max(sqrt(var_G + epsilon), G_abs_max / support_bound)`` (docs/recipe.md,
+    Reward scaling; SimbaV2). SB3's ``VecNormalize`` already updates G in that order (it zeroes G after a
     done, before the next reward is added) and keeps it out of pickles; this class replaces the
     scale (no clipping) and adds ``G_abs_max`` through :class:`ReturnStatistics`.
 
@@ -162,8 +235,8 @@ class VecReturnScaling(VecNormalize):
     :param venv: the VecEnv to wrap (outermost: above the frame stack)
     :param training: update the statistics
     :param gamma: discount of G; use the agent's discount (``make_vsimba_env`` passes the heuristic one)
-    :param epsilon: added to ``var_G`` under the square root (spec: 1e-8)
-    :param support_bound: the critic's support bound, 5 in the spec: a scaled return stays within it
+    :param epsilon: added to ``var_G`` under the square root (1e-8, paper Appendix B)
+    :param support_bound: the critic's support bound (5, paper Appendix B): a scaled return stays within it
     """
 
     def __init__(
@@ -174,10 +247,7 @@ class VecReturnScaling(VecNormalize):
         epsilon: float = 1e-8,
         support_bound: float = 5.0,
     ) -> None:
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if epsilon <= 0.0 or support_bound <= 0.0:
-            raise ValueError(f"epsilon and support_bound must be positive, got {epsilon} and {support_bound}")
+        _check_scaling_parameters(gamma, epsilon, support_bound)
         super().__init__(
             venv,
             training=training,
@@ -193,36 +263,112 @@ class VecReturnScaling(VecNormalize):
     @property
     def reward_scale(self) -> float:
         """The current divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)``."""
-        return max(float(np.sqrt(self.ret_rms.var + self.epsilon)), self.ret_rms.abs_max / self.support_bound)
+        return _return_scale(self.ret_rms, self.epsilon, self.support_bound)
 
     def _update_reward(self, reward: np.ndarray) -> None:
-        """Update G and its statistics, refusing a reward that would make them non-finite: they scale every
-        later sample, so one NaN (or a reward whose square overflows) would silently spoil the rest of the run."""
-        if not np.isfinite(reward).all():
-            env = int(np.flatnonzero(~np.isfinite(reward))[0])
-            raise ValueError(
-                f"VecReturnScaling got the reward {reward[env]} from env {env}: rewards must be finite. "
-                "make_vsimba_env(..., check_nan=True) (SB3's VecCheckNan) reports where a NaN first appears."
-            )
-        previous = self.ret_rms.copy(), self.returns.copy()
-        with np.errstate(over="ignore", invalid="ignore"):
-            super()._update_reward(reward)
-        if not (np.isfinite(self.ret_rms.var) and np.isfinite(self.ret_rms.mean) and np.isfinite(self.returns).all()):
-            self.ret_rms, self.returns = previous
-            largest = float(np.max(np.abs(self.returns * self.gamma + reward)))
-            raise ValueError(
-                f"The rewards {reward.tolist()} overflow the return statistics (|G| = {largest:.3g}, var_G is "
-                "computed from G^2): rescale the env's rewards so that |G| stays well below 1e150."
-            )
+        """Update G and its statistics, refusing non-finite rewards (they would spoil every later sample)."""
+        self.ret_rms, self.returns = _update_return_statistics(
+            self.ret_rms, self.returns, reward, self.gamma, type(self).__name__
+        )
 
     def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
         """Scale rewards with the current statistics (does not update them); unchanged when ``norm_reward`` is
-        False, as in ``VecNormalize``."""
+        False, as in ``VecNormalize``.
+
+        :param reward: raw rewards
+        :return: the scaled rewards
+        """
         if not self.norm_reward:
             return reward
-        # In float64: NumPy would cast the divisor to a float32 reward's dtype, where a scale above 3.4e38 is inf.
-        return (np.asarray(reward, dtype=np.float64) / self.reward_scale).astype(np.float32)
+        return _scale_rewards(reward, self.reward_scale)
 
     def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:
-        """Undo :meth:`normalize_reward` with the current statistics."""
+        """Undo :meth:`normalize_reward` with the current statistics.
+
+        :param reward: scaled rewards
+        :return: the raw rewards
+        """
         return reward * self.reward_scale
+
+
+class RewardScaler:
+    """:class:`VecReturnScaling`'s statistics and scale kept by the algorithm instead of an env wrapper: what
+    ``VSimbaSAC(reward_scaling="auto")`` uses on an env that does not scale its rewards itself (docs/recipe.md,
+    Reward scaling; paper, "Design Philosophy I", reward normalization; Table 1 (g)).
+
+    SB3 applies a ``VecNormalize``'s reward scale when it samples the replay buffer (``sample(env=...)``); this
+    object is used there the same way (through :class:`SamplingNormalizer`), so the buffer keeps raw rewards and
+    every batch is scaled with the current statistics. It is not a VecEnv wrapper, so the user's env, the rewards
+    it returns (and callbacks see) and the ``VecNormalize`` SB3 finds in it stay as they were, and the statistics
+    are pickled with the model by ``save()``. The update is ``VecNormalize``'s, with the episode starts that
+    ``OffPolicyAlgorithm`` tracks (``_last_episode_starts``) in place of the wrapper's own ``dones`` and resets:
+    ``G <- gamma * (1 - start) * G + r``, bitwise what :class:`VecReturnScaling` computes.
+
+    :param n_envs: number of envs (one G each)
+    :param gamma: discount of G: the agent's discount
+    :param epsilon: added to ``var_G`` under the square root (1e-8)
+    :param support_bound: the critic's support bound (5): a scaled return stays within it
+    """
+
+    def __init__(self, n_envs: int, gamma: float, epsilon: float = 1e-8, support_bound: float = 5.0) -> None:
+        _check_scaling_parameters(gamma, epsilon, support_bound)
+        self.gamma, self.epsilon, self.support_bound = gamma, epsilon, support_bound
+        self.ret_rms = ReturnStatistics()
+        self.returns = np.zeros(n_envs)
+
+    @property
+    def reward_scale(self) -> float:
+        """The current divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)``."""
+        return _return_scale(self.ret_rms, self.epsilon, self.support_bound)
+
+    def set_num_envs(self, n_envs: int) -> None:
+        """Follow a new env (``set_env`` / ``load(env=...)``): keep the statistics, restart G when the number of envs
+        changes (as ``VecNormalize.set_venv`` does).
+
+        :param n_envs: number of envs of the new VecEnv
+        """
+        if self.returns.shape != (n_envs,):
+            self.returns = np.zeros(n_envs)
+
+    def update(self, reward: np.ndarray, episode_starts: np.ndarray) -> None:
+        """Add one collected step of every env to the statistics.
+
+        :param reward: the raw rewards, one per env
+        :param episode_starts: which envs started a new episode with this step's observation
+        """
+        returns = np.where(np.asarray(episode_starts, dtype=bool), 0.0, self.returns)
+        self.ret_rms, self.returns = _update_return_statistics(
+            self.ret_rms, returns, np.asarray(reward), self.gamma, "VSimbaSAC's reward scaling"
+        )
+
+    def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
+        """Scale rewards with the current statistics (does not update them).
+
+        :param reward: raw rewards
+        :return: the scaled rewards
+        """
+        return _scale_rewards(reward, self.reward_scale)
+
+
+class SamplingNormalizer:
+    """What a replay buffer's ``sample(batch_size, env=...)`` is given when the algorithm scales the rewards: the
+    env's ``VecNormalize`` (if any) still normalises the observations, :class:`RewardScaler` scales the rewards.
+
+    :param vec_normalize: the ``VecNormalize`` of the training env, or ``None``
+    :param reward_scaler: the algorithm's reward scaler
+    """
+
+    norm_reward = True
+
+    def __init__(self, vec_normalize: VecNormalize | None, reward_scaler: RewardScaler) -> None:
+        self.vec_normalize, self.reward_scaler = vec_normalize, reward_scaler
+
+    @property
+    def norm_obs(self) -> bool:
+        return self.vec_normalize is not None and self.vec_normalize.norm_obs
+
+    def normalize_obs(self, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+        return obs if self.vec_normalize is None else self.vec_normalize.normalize_obs(obs)
+
+    def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
+        return self.reward_scaler.normalize_reward(reward)

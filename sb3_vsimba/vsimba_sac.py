@@ -1,5 +1,5 @@
 """VSimbaSAC: SB3's SAC with the V-Simba networks, categorical critic and update (paper, sections 3.3 and 4;
-spec, "Who trains what", "Losses", "Optimiser", "Data")."""
+docs/recipe.md, Who trains what, Losses, Optimiser, Augmentation, n-step returns)."""
 
 from __future__ import annotations
 
@@ -14,15 +14,16 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import obs_as_tensor
-from stable_baselines3.common.vec_env import VecFrameStack, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize, unwrap_vec_wrapper
 from torch.nn import functional as F
 
 from sb3_vsimba.augmentations import random_shift
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
-from sb3_vsimba.buffers import FrameStackReplayBuffer
-from sb3_vsimba.distributional import categorical_loss, categorical_td_target
+from sb3_vsimba.buffers import FrameStackReplayBuffer, MemoryEfficientNStepReplayBuffer
+from sb3_vsimba.distributional import categorical_loss, categorical_td_target, edge_mass
+from sb3_vsimba.pipeline import PipelineMixin
 from sb3_vsimba.policies import (
     CnnPolicy,
     MlpPolicy,
@@ -32,15 +33,20 @@ from sb3_vsimba.policies import (
     VSimbaPolicy,
     VSimbaQNetworks,
 )
-from sb3_vsimba.vec_env import VecReturnScaling
+from sb3_vsimba.vec_env import RewardScaler, SamplingNormalizer, VecReturnScaling
 
 SelfVSimbaSAC = TypeVar("SelfVSimbaSAC", bound="VSimbaSAC")
 
+#: ``train/target_clip_fraction`` is averaged over this many updates before it is compared with the threshold.
+TARGET_CLIP_WINDOW = 1_000
+#: Share of the projected targets' mass on the edge atoms above which the support is said to clip.
+TARGET_CLIP_WARNING = 0.1
 
-class VSimbaSAC(SAC):
-    """Soft Actor-Critic with the V-Simba architecture (Lee et al., "V-Simba").
 
-    The defaults are the paper's hyperparameters (Table 3; spec): AdamW with learning rate 1e-4 and weight
+class VSimbaSAC(PipelineMixin, SAC):
+    """Soft Actor-Critic with the V-Simba architecture (Kim et al., "V-Simba").
+
+    The defaults are the paper's hyperparameters (Table 3; docs/recipe.md): AdamW with learning rate 1e-4 and weight
     decay 1e-2 on every parameter (log-temperature included), batch 256, a 1M buffer, ``tau = 5e-3``,
     3-step returns, one gradient step per environment step after 5,000 uniformly random steps, initial
     temperature 0.01, target entropy ``-|A| / 2`` and a single categorical critic.
@@ -55,7 +61,7 @@ class VSimbaSAC(SAC):
 
     Differences from SB3's ``SAC`` that users can see: the temperature loss (SB3 uses
     ``-log_alpha * (log_pi + H_target)``), the update order (SB3 updates the critic before the actor),
-    ``target_entropy="auto"`` means ``-|A| / 2``, gSDE is not supported, and ``Dict`` observations fall back to
+    ``target_entropy="auto"`` means ``-|A| / 2``, and ``Dict`` observations fall back to
     1-step returns (SB3 has no n-step buffer for them).
 
     :param policy: ``"CnnPolicy"``, ``"MlpPolicy"``, ``"MultiInputPolicy"`` or a :class:`VSimbaPolicy` class
@@ -73,16 +79,37 @@ class VSimbaSAC(SAC):
     :param action_noise: optional exploration noise
     :param replay_buffer_class: replay buffer class (SB3's choice when ``None``)
     :param replay_buffer_kwargs: its keyword arguments
-    :param optimize_memory_usage: SB3's memory-saving buffer variant
+    :param optimize_memory_usage: store each observation once (SB3's memory-saving variant). With n-step returns
+        on vector observations the buffer is :class:`~sb3_vsimba.buffers.MemoryEfficientNStepReplayBuffer`;
+        frame-stacked images always get :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer`, which stores every
+        frame once (the flag is then set to ``False``). As in SB3, it needs
+        ``replay_buffer_kwargs=dict(handle_timeout_termination=False)`` and ``Dict`` observations do not support it
     :param n_steps: TD steps (3)
     :param ent_coef: ``"auto_<init>"`` to learn the temperature from ``init`` (``"auto_0.01"``), or a float
     :param target_update_interval: gradient steps between target updates (1)
     :param target_entropy: ``"auto"`` for ``-|A| / 2``, or a float
+    :param use_sde: explore with gSDE (generalised state-dependent exploration), as SB3's SAC; not the paper's
+    :param sde_sample_freq: with gSDE, sample a new noise matrix every this many steps (-1: once per rollout)
+    :param use_sde_at_warmup: with gSDE, explore with it instead of uniform actions before ``learning_starts``
     :param image_pad: random-shift range in pixels (4; 0 disables augmentation)
+    :param reward_scaling: the paper's return-variance reward scaling (docs/recipe.md, Reward scaling; Table 1 (g)).
+        ``"auto"`` (default): applied by the algorithm (:class:`~sb3_vsimba.vec_env.RewardScaler`, with this
+        ``gamma``) unless the env already normalises rewards, i.e. its outermost ``VecNormalize`` has
+        ``norm_reward=True`` (:class:`~sb3_vsimba.vec_env.VecReturnScaling`, as ``make_vsimba_env`` builds).
+        ``True``: applied by the algorithm in any case (at sampling time it replaces a ``VecNormalize``'s reward
+        normalisation, never adds to it). ``False``: the algorithm adds none (the env's own normalisation, if any,
+        applies as in SB3's SAC). Rewards are stored raw and scaled when sampled; the statistics are saved with the
+        model
     :param compile: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so parameter names
-        and saved models are unchanged). Meant for GPUs, where it is unmeasured so far; on the benchmark CPU it is
-        slower than eager (benchmarks/README.md). Where ``torch.compile`` cannot run (no compiler toolchain,
+        and saved models are unchanged). Meant for GPUs; CPU timings against eager: benchmarks/README.md, "What
+        makes (a) fast". Where ``torch.compile`` cannot run (no compiler toolchain,
         unsupported platform) a warning says so and the networks stay eager.
+    :param overlap_env: run each update while the VecEnv's workers step (``step_async``, update, ``step_wait``;
+        :class:`~sb3_vsimba.pipeline.PipelineMixin`): the update does not see the transition in flight, the rest is
+        SB3's loop. Needs envs that step elsewhere (``SubprocVecEnv``); see docs/guide/speed.md
+    :param prefetch: sample the next replay batch of a ``train()`` call in a background thread while the current
+        update runs (on CUDA on a side stream); bitwise the same batches. It helps when a call runs several gradient
+        steps (``n_envs > 1`` with ``gradient_steps=-1``, or ``train_freq > 1``)
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches)
@@ -124,8 +151,14 @@ class VSimbaSAC(SAC):
         ent_coef: str | float = "auto_0.01",
         target_update_interval: int = 1,
         target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
         image_pad: int = 4,
+        reward_scaling: bool | str = "auto",
         compile: bool = False,
+        overlap_env: bool = False,
+        prefetch: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -136,6 +169,17 @@ class VSimbaSAC(SAC):
     ):
         self.image_pad = image_pad
         self.compile = compile
+        self.overlap_env = overlap_env
+        self.prefetch = prefetch
+        if reward_scaling not in ("auto", True, False):
+            raise ValueError(
+                f"reward_scaling must be 'auto' (scale unless the env already normalises rewards), True or False, "
+                f"got {reward_scaling!r}"
+            )
+        self.reward_scaling = reward_scaling
+        self.reward_scaler: RewardScaler | None = None
+        self._target_clip_window = (0.0, 0)
+        self._target_clip_warned = False
         if isinstance(env, str) and env.startswith("vsimba/"):
             # SB3 would gym.make the id as it is: single frames, raw rewards, gamma 0.99.
             warnings.warn(
@@ -163,6 +207,9 @@ class VSimbaSAC(SAC):
             ent_coef=ent_coef,
             target_update_interval=target_update_interval,
             target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             policy_kwargs=policy_kwargs,
@@ -199,13 +246,26 @@ class VSimbaSAC(SAC):
                 "n_stack": n_stack,
                 "n_steps": self.n_steps,
                 "gamma": self.gamma,
+                "storage_device": "auto",  # frames in GPU memory when they fit there (issue 14)
                 **self.replay_buffer_kwargs,
             }
+            # It stores every frame once already: what optimize_memory_usage asks for, with timeouts and n-steps.
+            self.optimize_memory_usage = False
+        elif (
+            self.replay_buffer_class is None
+            and self.optimize_memory_usage
+            and self.n_steps > 1
+            and not isinstance(self.observation_space, spaces.Dict)
+        ):
+            # SB3's NStepReplayBuffer refuses optimize_memory_usage; this subclass supports it.
+            self.replay_buffer_class = MemoryEfficientNStepReplayBuffer
+            self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
         with warnings.catch_warnings():
             if "n_steps" in self.replay_buffer_kwargs:
                 # The buffer gets n_steps explicitly (ours, or SB3's NStepReplayBuffer restored by load()).
                 warnings.filterwarnings("ignore", message=".*n_steps=.* is ignored because a custom")
             super()._setup_model()
+        self._configure_reward_scaling()
         if self.ent_coef_optimizer is not None:
             # The paper optimises the temperature like every other parameter (AdamW, weight decay included).
             self.ent_coef_optimizer = self.policy.optimizer_class(
@@ -213,6 +273,67 @@ class VSimbaSAC(SAC):
             )  # type: ignore[call-arg]
         if self.compile:
             self._compile_networks()
+
+    def _configure_reward_scaling(self) -> None:
+        """Decide, for the current env, whether the algorithm scales the rewards (``reward_scaling``), keeping the
+        statistics of a loaded model; at ``verbose >= 1`` say what was decided."""
+        if self.env is None:
+            return  # loaded without an env: decided by set_env()
+        vec_normalize = self._vec_normalize_env
+        env_scales = vec_normalize is not None and bool(vec_normalize.norm_reward)
+        wanted = self.reward_scaling is True or (self.reward_scaling == "auto" and not env_scales)
+        if not wanted:
+            if self.reward_scaler is not None:
+                warnings.warn(
+                    f"This model scaled its rewards itself (scale {self.reward_scaler.reward_scale:.4g}); with "
+                    f"reward_scaling={self.reward_scaling!r} and this env "
+                    f"({type(vec_normalize).__name__ if env_scales else 'raw rewards'}) it no longer does.",
+                    stacklevel=3,
+                )
+            self.reward_scaler = None
+            if self.verbose >= 1:
+                reason = (
+                    f"the env's {type(vec_normalize).__name__} normalises rewards"
+                    if env_scales
+                    else "reward_scaling=False: rewards stay raw"
+                )
+                print(f"VSimbaSAC: no reward scaling by the algorithm ({reason}).")
+            return
+        if self.reward_scaler is None:
+            support = [self.policy_kwargs.get("v_min", -5.0), self.policy_kwargs.get("v_max", 5.0)]
+            bound = min(abs(v) for v in support)
+            self.reward_scaler = RewardScaler(self.n_envs, self.gamma, support_bound=bound)
+        else:
+            self.reward_scaler.set_num_envs(self.n_envs)
+        if self.verbose >= 1:
+            print(
+                f"VSimbaSAC: scaling rewards by the return-variance scale (gamma={self.reward_scaler.gamma}, support "
+                f"bound {self.reward_scaler.support_bound}) at sampling time"
+                + (f", instead of the env's {type(vec_normalize).__name__}" if env_scales else "")
+                + "; reward_scaling=False turns it off."
+            )
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        self._configure_reward_scaling()
+
+    def _sampling_env(self) -> VecNormalize | SamplingNormalizer | None:
+        """What ``replay_buffer.sample(env=...)`` gets: the env's ``VecNormalize`` as in SB3, or, when the algorithm
+        scales the rewards, a :class:`~sb3_vsimba.vec_env.SamplingNormalizer` with its scaler."""
+        if self.reward_scaler is None:
+            return self._vec_normalize_env
+        return SamplingNormalizer(self._vec_normalize_env, self.reward_scaler)
+
+    def sample_replay(self, batch_size: int) -> ReplayBufferSamples:
+        """A replay batch as :meth:`train` samples it: observations normalised by the env's ``VecNormalize`` (if any)
+        and rewards scaled with the current statistics.
+
+        :param batch_size: number of transitions
+        :return: the batch
+        """
+        if self.replay_buffer is None:
+            raise ValueError("The model has no replay buffer yet: call learn() or load_replay_buffer() first")
+        return self.replay_buffer.sample(batch_size, env=self._sampling_env())  # type: ignore[arg-type]
 
     def _compile_networks(self) -> None:
         """``torch.compile`` the encoder, the actor's trunk and the critic heads (online and target) in place, after
@@ -227,7 +348,10 @@ class VSimbaSAC(SAC):
                 stacklevel=3,
             )
             return
-        for module in (self.critic.features_extractor, self.actor.trunk, self.critic.q_networks, self.critic_target):
+        modules = [self.critic.features_extractor, self.actor.trunk, self.critic.q_networks, self.critic_target]
+        if not self.policy.share_features_extractor:
+            modules.append(self.actor.features_extractor)
+        for module in modules:
             module.compile()
 
     def _frame_stack_size(self) -> int | None:
@@ -247,13 +371,22 @@ class VSimbaSAC(SAC):
         return random_shift(obs, self.image_pad) if obs.dim() == 4 else obs
 
     def _critic_target(
-        self, next_features: th.Tensor, rewards: th.Tensor, discounts: th.Tensor, dones: th.Tensor, alpha: th.Tensor
+        self,
+        next_features: th.Tensor,
+        rewards: th.Tensor,
+        discounts: th.Tensor,
+        dones: th.Tensor,
+        alpha: th.Tensor,
+        next_actor_features: th.Tensor | None = None,
     ) -> th.Tensor:
-        """The soft TD target of the current actor and temperature and the target head (spec, "Losses"): the
-        projected categorical distribution ``(B, n_atoms)``, or the scalar target ``(B, 1)`` of the MSE critic."""
+        """The soft TD target of the current actor and temperature and the target head (docs/recipe.md, Losses): the
+        projected categorical distribution ``(B, n_atoms)``, or the scalar target ``(B, 1)`` of the MSE critic.
+        ``next_actor_features`` are the actor's own encoder's (``share_features_extractor=False``), else
+        ``next_features`` serve both."""
         q_networks = self.critic.q_networks
+        actor_features = next_features if next_actor_features is None else next_actor_features
         with th.no_grad():
-            next_actions, next_log_prob = self.actor.action_log_prob_from_features(next_features)
+            next_actions, next_log_prob = self.actor.action_log_prob_from_features(actor_features)
             next_outputs = self.critic_target(next_features, next_actions)
             entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
             if q_networks.categorical:
@@ -266,7 +399,8 @@ class VSimbaSAC(SAC):
             return rewards + discounts * (1.0 - dones) * (next_q + entropy_bonus)
 
     def _critic_loss_to(self, features: th.Tensor, actions: th.Tensor, target: th.Tensor) -> th.Tensor:
-        """The loss of every critic head towards a fixed ``target`` of :meth:`_critic_target`: cross-entropy for
+        """The loss of every critic head, on encoder features, towards a fixed ``target`` of
+        :meth:`_critic_target`: cross-entropy for
         the categorical critic, MSE for the scalar one, summed over the heads."""
         q_networks = self.critic.q_networks
         outputs = q_networks(features, actions)
@@ -274,38 +408,55 @@ class VSimbaSAC(SAC):
             return th.stack([categorical_loss(logits, target) for logits in outputs]).sum()
         return th.stack([F.mse_loss(q, target) for q in outputs]).sum()
 
-    def _critic_loss(
-        self,
-        features: th.Tensor,
-        next_features: th.Tensor,
-        actions: th.Tensor,
-        rewards: th.Tensor,
-        discounts: th.Tensor,
-        dones: th.Tensor,
-        alpha: th.Tensor,
-    ) -> th.Tensor:
-        """The critic loss on encoder features, towards the target built from ``next_features``."""
-        target = self._critic_target(next_features, rewards, discounts, dones, alpha)
+    def td_target(self, replay_data: ReplayBufferSamples, next_observations: PyTorchObs | None = None) -> th.Tensor:
+        """The TD target of :meth:`train` for a replay batch, with the current actor, temperature and target head
+        (docs/recipe.md, Losses): the projected categorical distribution ``(B, n_atoms)``, or the scalar target
+        ``(B, 1)`` of the MSE critic. Computed without gradients; next actions are sampled from torch's global RNG.
+
+        :param replay_data: a replay batch (rewards, discounts, dones and, by default, next observations)
+        :param next_observations: the next observations as the target should see them (e.g. randomly shifted, as
+            in training); ``None``: ``replay_data.next_observations`` as stored
+        :return: the target, without gradient
+        """
+        next_obs = replay_data.next_observations if next_observations is None else next_observations
+        with th.no_grad():
+            next_features = self.critic.extract_features(next_obs, self.critic.features_extractor)
+            next_actor_features = self.policy.actor_features(next_obs, next_features)
+        return self._critic_target(
+            next_features,
+            replay_data.rewards,
+            self._discounts(replay_data),
+            replay_data.dones,
+            self._ent_coef(),
+            next_actor_features,
+        )
+
+    def critic_loss_to(self, observations: PyTorchObs, actions: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """The critic (and encoder) loss of :meth:`train` towards a fixed ``target`` of :meth:`td_target`;
+        differentiable with respect to the encoder and the critic heads (e.g. for
+        :func:`sb3_vsimba.diagnostics.sharpness`).
+
+        :param observations: the observations as the loss should see them (e.g. randomly shifted)
+        :param actions: the batch's actions
+        :param target: from :meth:`td_target`
+        :return: the scalar loss (summed over the critic heads)
+        """
+        features = self.critic.extract_features(observations, self.critic.features_extractor)
         return self._critic_loss_to(features, actions, target)
 
     def critic_loss(self, replay_data: ReplayBufferSamples, augment: bool = True) -> th.Tensor:
         """The critic (and encoder) loss of :meth:`train` on a replay batch, with the current networks and
-        temperature; differentiable with respect to the encoder and critic head (e.g. for
-        :func:`sb3_vsimba.diagnostics.sharpness`). It samples actions (and shifts) from torch's global RNG.
+        temperature: :meth:`critic_loss_to` towards :meth:`td_target`. It samples actions (and shifts) from
+        torch's global RNG.
 
-        :param replay_data: a batch from the replay buffer
+        :param replay_data: a batch from the replay buffer (e.g. :meth:`sample_replay`)
         :param augment: apply the random shift as in training
+        :return: the scalar loss
         """
         prepare = self._augment if augment else (lambda obs: obs)
-        encoder = self.critic.features_extractor
-        features = self.critic.extract_features(prepare(replay_data.observations), encoder)
-        with th.no_grad():
-            next_features = self.critic.extract_features(prepare(replay_data.next_observations), encoder)
-        discounts = self._discounts(replay_data)
-        alpha = self._ent_coef()
-        return self._critic_loss(
-            features, next_features, replay_data.actions, replay_data.rewards, discounts, replay_data.dones, alpha
-        )
+        observations, next_observations = prepare(replay_data.observations), prepare(replay_data.next_observations)
+        target = self.td_target(replay_data, next_observations)
+        return self.critic_loss_to(observations, replay_data.actions, target)
 
     def _discounts(self, replay_data: ReplayBufferSamples) -> th.Tensor:
         if replay_data.discounts is not None:
@@ -327,6 +478,8 @@ class VSimbaSAC(SAC):
         }
         if self.ent_coef_optimizer is not None:
             logs["ent_coef_loss"] = []
+        if self.critic.q_networks.categorical:
+            logs["target_clip_fraction"] = []
 
         self._train_steps(gradient_steps, batch_size, logs)
         # One host synchronisation per train() call, for all logged scalars together (and the finiteness check).
@@ -337,6 +490,36 @@ class VSimbaSAC(SAC):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, value in zip(logs, means, strict=True):
             self.logger.record(f"train/{key}", value)
+        if "target_clip_fraction" in logs:
+            self._watch_target_clipping(means[list(logs).index("target_clip_fraction")], gradient_steps)
+
+    def _watch_target_clipping(self, fraction: float, gradient_steps: int) -> None:
+        """Warn once when the projected TD targets' mass on the support's edge atoms averages above
+        ``TARGET_CLIP_WARNING`` over ``TARGET_CLIP_WINDOW`` updates: the returns then lie outside the support and
+        the categorical critic learns little."""
+        total, count = self._target_clip_window
+        total, count = total + fraction * gradient_steps, count + gradient_steps
+        if count < TARGET_CLIP_WINDOW:
+            self._target_clip_window = (total, count)
+            return
+        self._target_clip_window = (0.0, 0)
+        if self._target_clip_warned or total / count <= TARGET_CLIP_WARNING:
+            return
+        self._target_clip_warned = True
+        support = self.critic.q_networks.support
+        scaling = (
+            f"rewards are scaled with scale {self.reward_scaler.reward_scale:.4g}"
+            if self.reward_scaler is not None
+            else f"the algorithm does not scale rewards (reward_scaling={self.reward_scaling!r})"
+        )
+        warnings.warn(
+            f"The critic's TD targets put {100 * total / count:.1f}% of their probability mass on the edge atoms of "
+            f"the support [{support[0].item():g}, {support[-1].item():g}] over the last {count} updates (at env step "
+            f"{self.num_timesteps}; train/target_clip_fraction): the returns exceed the support, so the critic "
+            f"cannot tell values apart. Here {scaling}. Fixes: turn reward scaling on (reward_scaling='auto' or "
+            "True, or make_vsimba_env), or widen the support (policy_kwargs=dict(v_min=..., v_max=...)).",
+            stacklevel=2,
+        )
 
     def _raise_non_finite(self, what: str) -> None:
         """Stop training on a non-finite value, naming it and the parameter groups that went non-finite."""
@@ -356,20 +539,29 @@ class VSimbaSAC(SAC):
         )
 
     def _train_steps(self, gradient_steps: int, batch_size: int, logs: dict[str, list[th.Tensor]]) -> None:
-        """The gradient steps of :meth:`train`, in the spec's order, collecting the logged scalars as tensors."""
+        """The gradient steps of :meth:`train`, in the order of docs/recipe.md, Who trains what, collecting the logged
+        scalars as tensors."""
         actor_params = self.actor.optimizer.param_groups[0]["params"]
         encoder = self.critic.features_extractor
         q_networks = self.critic.q_networks
+        sampling_env = self._sampling_env()
+        batches = self.replay_batches(gradient_steps, batch_size, env=sampling_env)
         for gradient_step in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            data = next(batches)
             discounts = self._discounts(data)
-            features = self.critic.extract_features(self._augment(data.observations), encoder)
+            if self.use_sde:
+                self.actor.reset_noise()  # as SB3's SAC.train: log_std has changed since the last draw
+            observations, next_observations = self._augment(data.observations), self._augment(data.next_observations)
+            features = self.critic.extract_features(observations, encoder)
             with th.no_grad():
-                next_features = self.critic.extract_features(self._augment(data.next_observations), encoder)
+                next_features = self.critic.extract_features(next_observations, encoder)
+                next_actor_features = self.policy.actor_features(next_observations, next_features)
 
-            # 1. Actor, on detached features; only the actor's weights get gradients.
+            # 1. Actor, on detached features (or its own encoder's); only the actor's weights get gradients.
             alpha = actor_alpha = self._ent_coef()
-            actions_pi, log_prob = self.actor.action_log_prob_from_features(features)
+            actions_pi, log_prob = self.actor.action_log_prob_from_features(
+                self.policy.actor_features(observations, features)
+            )
             q_pi = q_networks.q_values(features.detach(), actions_pi).min(dim=0).values
             actor_loss = (alpha * log_prob - q_pi).mean()
             self.actor.optimizer.zero_grad()
@@ -387,9 +579,8 @@ class VSimbaSAC(SAC):
                 alpha = self._ent_coef()
 
             # 3. Critic and encoder, towards the target of the new actor and temperature.
-            critic_loss = self._critic_loss(
-                features, next_features, data.actions, data.rewards, discounts, data.dones, alpha
-            )
+            target = self._critic_target(next_features, data.rewards, discounts, data.dones, alpha, next_actor_features)
+            critic_loss = self._critic_loss_to(features, data.actions, target)
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
@@ -404,6 +595,8 @@ class VSimbaSAC(SAC):
             logs["ent_coef"].append(actor_alpha.reshape(()))  # as SB3: the value the actor loss used
             logs["entropy"].append(entropy)
             logs["q_mean"].append(q_pi.detach().mean())
+            if "target_clip_fraction" in logs:
+                logs["target_clip_fraction"].append(edge_mass(target))
 
     def _store_transition(
         self,
@@ -418,7 +611,14 @@ class VSimbaSAC(SAC):
         update_statistics = getattr(self.critic.features_extractor, "update_statistics", None)
         if update_statistics is not None:
             update_statistics(obs_as_tensor(new_obs, self.device))
+        if self.reward_scaler is not None:
+            raw = reward if self._vec_normalize_env is None else self._vec_normalize_env.get_original_reward()
+            starts = self._last_episode_starts
+            self.reward_scaler.update(raw, np.ones(len(raw), dtype=bool) if starts is None else starts)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        # SB3's off-policy loop leaves this at the reset's ones; the reward scaler needs it per step (it is what
+        # on-policy algorithms keep there, and learn() and checkpoint restarts set it to ones after a reset).
+        self._last_episode_starts = np.asarray(dones, dtype=bool)
 
     def learn(
         self: SelfVSimbaSAC,

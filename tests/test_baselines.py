@@ -1,5 +1,5 @@
 """The comparison policies against DrQ-v2's published networks (transcribed below from facebookresearch/drqv2,
-drqv2.py), IMPALA's figure and the spec's parameter count; VSimbaSAC trains them on a rendered DMC env."""
+drqv2.py), IMPALA's figure and the parameter count of docs/recipe.md; VSimbaSAC trains them on a rendered DMC env."""
 
 import numpy as np
 import pytest
@@ -91,7 +91,7 @@ def no_orthogonal_init(monkeypatch):
 def test_drqv2_parameter_count(no_orthogonal_init, action_dim):
     policy = make_policy(action_dim=action_dim)
     ours = n_params(policy.actor, policy.critic)  # no target network, the shared encoder once
-    # DrQ-v2's own (DDPG) networks are the spec's count ...
+    # DrQ-v2's own (DDPG) networks have the count of docs/recipe.md, Parameter counts ...
     reference = n_params(
         ReferenceEncoder(9), *(cls(39200, action_dim, 50, 1024) for cls in (ReferenceActor, ReferenceCritic))
     )

@@ -375,3 +375,136 @@ def test_bad_input_is_rejected_with_the_fix() -> None:
     on_tensors.add(*record(venv, 1)[0])
     with pytest.raises(ValueError, match="norm_obs=False"):
         on_tensors.sample(4, env=VecNormalize(venv, norm_obs=True, norm_reward=False))
+
+
+def filled(storage_device: str | None, n_add: int = 40, **kwargs: Any) -> tuple[FrameStackReplayBuffer, list[tuple]]:
+    """A buffer of 3 envs with reset-frame padding, ``n_add`` transitions in, and the transitions recorded after."""
+    venv = gym_stacked(FRAME, "reset")
+    transitions = record(venv, n_add + 20)
+    buffer = FrameStackReplayBuffer(
+        60,
+        venv.observation_space,
+        venv.action_space,
+        n_envs=3,
+        n_stack=N_STACK,
+        storage_device=storage_device,
+        **kwargs,
+    )
+    for transition in transitions[:n_add]:
+        buffer.add(*transition)
+    return buffer, transitions[n_add:]
+
+
+def assert_same_state(loaded: FrameStackReplayBuffer, original: FrameStackReplayBuffer) -> None:
+    """Bitwise equal frame stores, arrays and counters."""
+    for name in ("frames", "actions", "rewards", "dones", "timeouts", "episode_pos", "start_ids", "_last_next_obs"):
+        ours, theirs = getattr(loaded, name), getattr(original, name)
+        assert type(ours) is type(theirs), name
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs), err_msg=name)
+    assert type(loaded.start_frames.frames) is type(original.start_frames.frames)
+    np.testing.assert_array_equal(np.asarray(loaded.start_frames.frames), np.asarray(original.start_frames.frames))
+    for name in ("pos", "full", "_n_added", "storage_device"):
+        assert getattr(loaded, name) == getattr(original, name), name
+    assert (loaded.start_frames.head, loaded.start_frames.tail) == (
+        original.start_frames.head,
+        original.start_frames.tail,
+    )
+
+
+@pytest.mark.parametrize("storage_device", [None, "cpu", "auto"])
+def test_pickle_round_trip_is_bitwise(tmp_path: Any, storage_device: str | None) -> None:
+    """save_to_pkl / load_from_pkl (and deepcopy, and protocol 4) restore the buffer bitwise; it samples and goes
+    on filling as the original does."""
+    import copy
+    import pickle
+
+    original, later = filled(storage_device)
+    save_to_pkl(tmp_path / "buffer.pkl", original)
+    copies = [
+        load_from_pkl(tmp_path / "buffer.pkl"),
+        copy.deepcopy(original),
+        pickle.loads(pickle.dumps(original, protocol=4)),
+    ]
+    for loaded in copies:
+        assert_same_state(loaded, original)
+    shallow = copy.copy(original)  # never pickled: shares the frame stores, as a shallow copy does
+    assert shallow.frames is original.frames and shallow.start_frames.frames is original.start_frames.frames
+    for transition in later:
+        for buffer in [original, *copies]:
+            buffer.add(*transition)
+    for loaded in copies:
+        assert_same_state(loaded, original)
+        assert_same_samples(loaded, original)
+
+
+def test_pickle_streams_the_host_store_without_a_copy() -> None:
+    """Protocol 5 writes a host store from its own memory: the pickled stand-in's chunk is a view of the frames,
+    and a single-chunk load is used in place."""
+    for storage_device in (None, "cpu"):
+        buffer, _ = filled(storage_device)
+        (chunk,) = list(buffers.FramesToPickle(buffer.frames)._chunks())
+        assert np.shares_memory(chunk, np.asarray(buffer.frames))
+        restored = buffers.PickledFrames(tuple(buffer.frames.shape), buffers._numpy_dtype(buffer.frames).str)
+        restored.append(chunk)
+        placed = restored.place(buffer.storage_device)
+        assert np.shares_memory(np.asarray(placed), chunk) and type(placed) is type(buffer.frames)
+
+
+@pytest.mark.parametrize("chunk_size", [1, 7, 1000, 10**9])
+def test_staged_chunks_rebuild_the_store(chunk_size: int) -> None:
+    """The device path of pickling (run here on a CPU tensor): flat host chunks, rebuilt bitwise on the host or as a
+    tensor."""
+    import pickle
+
+    buffer, _ = filled("cpu", n_add=10)
+    store = buffer.start_frames.frames
+    stand_in = buffers.FramesToPickle(store)
+    stand_in._chunks = lambda: stand_in._staged_chunks(chunk_size)  # type: ignore[method-assign]
+    data = pickle.dumps(stand_in, protocol=pickle.HIGHEST_PROTOCOL)
+    for device in (None, th.device("cpu")):
+        placed = pickle.loads(data).place(device)
+        assert isinstance(placed, np.ndarray) if device is None else isinstance(placed, th.Tensor)
+        np.testing.assert_array_equal(np.asarray(placed), store.numpy())
+    with pytest.raises(ValueError, match="Corrupt pickled frame store"):
+        broken = pickle.loads(data)
+        broken.chunks.pop()
+        broken.place(None)
+
+
+def test_auto_storage_picks_the_host_without_cuda(caplog: pytest.LogCaptureFixture) -> None:
+    """On a CPU-only machine (or batches sampled for the CPU) "auto" keeps NumPy storage, logged once with the size."""
+    with caplog.at_level("INFO", logger="sb3_vsimba.buffers"):
+        buffer, _ = filled("auto", n_add=5)
+    assert buffer.storage_device is None and isinstance(buffer.frames, np.ndarray)
+    (record_,) = [r for r in caplog.records if r.name == "sb3_vsimba.buffers"]
+    frames, _ = buffers.estimate_memory(60, FRAME, 2, n_envs=3, n_stack=N_STACK)
+    assert f"{frames / 1e9:.2f} GB" in record_.getMessage() and "host memory" in record_.getMessage()
+
+
+def test_auto_storage_rule(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rule with CUDA present (mocked): the device when frames + margin fit in its free memory, else the host."""
+    gb = 1024**3
+    monkeypatch.setattr(buffers.th.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(buffers.th.cuda, "mem_get_info", lambda device: (40 * gb, 80 * gb))  # margin: 8 GB
+    cuda = th.device("cuda")
+    assert buffers.auto_storage_device(cuda, 32 * gb) == cuda
+    assert buffers.auto_storage_device(cuda, 32 * gb + 1) is None
+    assert buffers.auto_storage_device(th.device("cpu"), 1) is None
+
+
+def test_cuda_stored_pickle_loads_without_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A pickle of a buffer built with storage_device="cuda" (the state faked here) loads on the host with a warning;
+    "auto" is decided again on load."""
+    import pickle
+
+    original, _ = filled("cpu", n_add=20)
+    original.requested_storage_device = "cuda"
+    data = pickle.dumps(original, protocol=pickle.HIGHEST_PROTOCOL)
+    with pytest.warns(UserWarning, match="CUDA is not available here: the frames go to host memory"):
+        loaded = pickle.loads(data)
+    assert loaded.storage_device is None and isinstance(loaded.frames, np.ndarray)
+    np.testing.assert_array_equal(loaded.frames, original.frames.numpy())
+    assert_same_samples(loaded, original)
+    original.requested_storage_device = "auto"
+    loaded = pickle.loads(pickle.dumps(original, protocol=pickle.HIGHEST_PROTOCOL))
+    assert loaded.storage_device is None and isinstance(loaded.start_frames.frames, np.ndarray)

@@ -14,6 +14,7 @@ import os
 import pickle
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -91,17 +92,9 @@ def make_env(n_envs: int = 1, seed: int | None = None) -> VecEnv:
     return VecReturnScaling(VecPaddedFrameStack(venv, 3), gamma=0.9)
 
 
-def make_model(env: VecEnv) -> VSimbaSAC:
-    return VSimbaSAC(
-        "CnnPolicy",
-        env,
-        buffer_size=400,
-        learning_starts=30,
-        batch_size=8,
-        gamma=0.9,  # make_env's reward-scaling discount
-        seed=0,
-        policy_kwargs=TINY_POLICY,
-    )
+def make_model(env: VecEnv, **kwargs: Any) -> VSimbaSAC:
+    options = dict(buffer_size=400, learning_starts=30, batch_size=8, seed=0, policy_kwargs=TINY_POLICY)
+    return VSimbaSAC("CnnPolicy", env, gamma=0.9, **{**options, **kwargs})  # gamma: make_env's scaling discount
 
 
 class PausingCheckpoints(ResumableCheckpointCallback):
@@ -533,8 +526,8 @@ def test_size_estimate_bounds_the_real_checkpoint(tmp_path):
 def test_disk_preflight_refuses_before_the_first_checkpoint_with_the_numbers(tmp_path, monkeypatch):
     model = make_model(make_env())
     size = checkpoint_size(model).total
-    usage = ckpt.shutil.disk_usage(tmp_path)
-    monkeypatch.setattr(ckpt.shutil, "disk_usage", lambda path: usage._replace(free=2 * size))
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage._replace(free=2 * size))
     with pytest.raises(InsufficientDiskSpaceError) as error:
         model.learn(10, callback=ResumableCheckpointCallback(5, tmp_path, keep_last=2))
     message = str(error.value)

@@ -71,9 +71,10 @@ class Recorder(BaseCallback):
         return True
 
 
-def spec_reward_scale(raw_rewards, dones, gamma: float) -> float:
-    """The spec's scale, written from its formula: ``G <- gamma (1 - done_prev) G + r``, then
-    ``max(sqrt(var_G + 1e-8), max|G| / 5)`` (the running variance's 1e-4 prior count is negligible here)."""
+def recipe_reward_scale(raw_rewards, dones, gamma: float) -> float:
+    """The reward scale of docs/recipe.md, Reward scaling, written from its formula:
+    ``G <- gamma (1 - done_prev) G + r``, then ``max(sqrt(var_G + 1e-8), max|G| / 5)`` (the running variance's
+    1e-4 prior count is negligible here)."""
     returns, g = [], 0.0
     for reward, done in zip(raw_rewards, dones, strict=True):
         g = gamma * g + reward
@@ -135,8 +136,8 @@ def test_reward_scaling_and_stored_frames_under_the_cli(monkeypatch, tmp_path, b
     assert raw.min() > 0  # cartpole-balance pays every step: the scale is far from 1
 
     # At sampling time (VSimbaSAC.train samples with env=model._vec_normalize_env) the rewards are divided by
-    # the spec's current scale, inside 3-step returns cut at the episode end.
-    scale = spec_reward_scale(raw, recorder.dones, GAMMA)
+    # the current scale (docs/recipe.md, Reward scaling), inside 3-step returns cut at the episode end.
+    scale = recipe_reward_scale(raw, recorder.dones, GAMMA)
     assert scaling.reward_scale == pytest.approx(scale, rel=1e-4)
     indices = np.arange(steps - 3)
     batch = buffer_._get_samples(indices, env=model._vec_normalize_env)
@@ -149,6 +150,18 @@ def test_reward_scaling_and_stored_frames_under_the_cli(monkeypatch, tmp_path, b
     np.testing.assert_allclose(batch.discounts.numpy()[:, 0], expected_discounts, rtol=1e-5)
     assert batch.observations.dtype == th.uint8
     np.testing.assert_array_equal(batch.observations.numpy(), stored[indices])
+
+
+@pytest.mark.parametrize(("setting", "env_scaler"), [(None, True), ("False", False)])
+def test_table_1_g_turns_off_both_scalers(monkeypatch, tmp_path, setting, env_scaler):
+    """The paper's runs scale once, in the env; `reward_scaling:False` (Table 1 (g)) must not leave VSimbaSAC's own
+    default scaling on either."""
+    argv = ["--env", ENV_ID, "-f", str(tmp_path), "--eval-freq", "-1", "-n", "10", "--hyperparams", "buffer_size:100"]
+    argv += [f"reward_scaling:{setting}"] if setting is not None else []
+    _, model = build(monkeypatch, argv)
+    assert isinstance(model.get_vec_normalize_env(), VecReturnScaling) is env_scaler
+    assert model.reward_scaler is None  # one scale at most: the env's
+    assert model.reward_scaling == ("auto" if setting is None else False)
 
 
 def test_env_kwargs_from_the_hyperparams_reach_the_eval_env(monkeypatch, tmp_path):
@@ -215,6 +228,7 @@ def test_cli_errors(tmp_path):
         enjoy(["--env", ENV_ID, "-f", str(tmp_path), "--exp-id", "3"])
 
 
+@pytest.mark.timeout(240)
 def test_optuna_two_workers_share_one_study(monkeypatch, tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     study_args = ["--storage", storage, "--study-name", "cartpole", "-f", str(tmp_path)]
@@ -240,6 +254,7 @@ def test_optuna_two_workers_share_one_study(monkeypatch, tmp_path):
     assert model.policy_kwargs == {**expected["policy_kwargs"], "use_sde": False}  # SAC adds use_sde
 
 
+@pytest.mark.timeout(600)
 def test_train_enjoy_plot_end_to_end(tmp_path):
     logs, tb = tmp_path / "logs", tmp_path / "tb"
     command = [sys.executable, "-m", "sb3_vsimba.cli", "train", "--env", ENV_ID, "-n", "1000", "--seed", "0"]

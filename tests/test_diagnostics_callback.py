@@ -130,7 +130,7 @@ def test_critic_loss_is_the_one_train_minimises(policy, kwargs):
     logged = model.logger.name_to_value["train/critic_loss"]
     np.random.set_state(numpy_state)
     th.set_rng_state(torch_state)
-    data = model.replay_buffer.sample(8, env=model._vec_normalize_env)
+    data = model.sample_replay(8)
     obs, next_obs = model._augment(data.observations), model._augment(data.next_observations)
     with th.no_grad():
         model.actor.action_log_prob_from_features(model.critic.extract_features(obs, model.policy.encoder))

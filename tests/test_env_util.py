@@ -18,7 +18,7 @@ def test_heuristic_discount_is_the_clipped_formula():
 
 
 @pytest.mark.parametrize(("suite", "gamma"), [("dmc", 0.99), ("metaworld", 0.98), ("adroit", 0.95)])
-def test_the_suites_discounts_are_the_specs(suite, gamma):
+def test_the_suites_discounts_are_the_recipes(suite, gamma):
     assert heuristic_discount(SUITES[suite].episode_length(action_repeat=2)) == pytest.approx(gamma)
 
 

@@ -61,13 +61,13 @@ def test_task_lists_match_the_installed_suites():
     assert len(ENV_IDS) == len(set(ENV_IDS)) == len(DMC_TASKS) + 1 + 2 * len(METAWORLD_TASKS) + 6
 
 
-def test_paper_tasks_are_the_specs_29():
-    spec_tasks = {
+def test_paper_tasks_are_the_papers_29():
+    paper_task_names = {
         "dmc-medium": "acrobot-swingup cartpole-swingup_sparse cheetah-run finger-turn_easy finger-turn_hard "
         "hopper-hop quadruped-run quadruped-walk reacher-easy reacher-hard walker-run",
         "dmc-hard": "dog-run dog-trot dog-stand dog-walk humanoid-run humanoid-stand humanoid-walk",
     }
-    for group, names in spec_tasks.items():
+    for group, names in paper_task_names.items():
         assert set(PAPER_TASKS[group]) == {f"vsimba/dmc-{name}-v0" for name in names.split()}
     dense, sparse = ["assembly", "disassemble", "pick-place-wall", "stick-pull"], ["coffee-push", "hammer", "soccer"]
     assert set(PAPER_TASKS["metaworld"]) == {f"vsimba/metaworld-{t}-v0" for t in dense} | {

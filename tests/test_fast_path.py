@@ -41,7 +41,8 @@ def channel_ln(x, ln):
 
 
 def textbook_features(enc, images):
-    """The spec's encoder on ``images`` scaled to [0, 1], in NCHW with explicit 1x1 convolutions."""
+    """The encoder of docs/recipe.md, Encoder, on ``images`` scaled to [0, 1], in NCHW with explicit 1x1
+    convolutions."""
     x = images - enc.offset
     if not isinstance(enc.input_norm, th.nn.Identity):
         x = channel_ln(x, enc.input_norm.norm)

@@ -146,8 +146,8 @@ def test_frame_stack_refuses_what_it_would_stack_wrongly():
 
 
 def pooled_scale(returns: list[float], epsilon: float = 1e-8, bound: float = 5.0) -> float:
-    """The spec's divisor from the closed-form pooled moments of a prior (count 1e-4, mean 0, var 1) and every
-    return so far: ``max(sqrt(var_G + eps), max|G| / bound)``."""
+    """The divisor of docs/recipe.md, Reward scaling, from the closed-form pooled moments of a prior (count 1e-4,
+    mean 0, var 1) and every return so far: ``max(sqrt(var_G + eps), max|G| / bound)``."""
     g = np.asarray(returns, dtype=np.float64)
     count = 1e-4 + len(g)
     mean = g.sum() / count

@@ -112,9 +112,19 @@ def test_a_nan_reward_stops_the_run_at_the_scaler_and_the_checkpoints_are_kept(t
     check_finite(resumed)
 
 
+def test_a_nan_reward_on_a_raw_env_stops_the_run_at_the_algorithms_scaler(tmp_path):
+    # reward_scaling="auto" on an env without a scaler: VSimbaSAC's own scaler refuses it before it is stored.
+    model = make_model(nan_reward_env(step=45, reward_scaling=False))
+    callback = RecordingCheckpoints(20, tmp_path, episode_end_wait=0)
+    with pytest.raises(ValueError, match="VSimbaSAC's reward scaling got the reward nan from env 0"):
+        model.learn(100, callback=callback)
+    assert model.num_timesteps == 45 and model.replay_buffer.pos == 44
+    assert_kept(callback, tmp_path, newest=40)
+
+
 def test_a_nan_reward_without_scaling_is_named_by_the_update(tmp_path):
     # Stored raw, the NaN reaches the critic's target as soon as a sample's n-step window holds it.
-    model = make_model(nan_reward_env(step=45, reward_scaling=False))
+    model = make_model(nan_reward_env(step=45, reward_scaling=False), reward_scaling=False)
     callback = RecordingCheckpoints(20, tmp_path, episode_end_wait=0)
     with pytest.raises(
         FloatingPointError, match=r"Non-finite training values at update \d+ \(env step \d+\): .*critic_loss"
@@ -126,7 +136,7 @@ def test_a_nan_reward_without_scaling_is_named_by_the_update(tmp_path):
 
 def test_a_nan_reward_during_warm_up_is_refused_by_the_checkpoint(tmp_path):
     # No update yet (learning starts at 30): the checkpoint's own check names the stored reward.
-    model = make_model(nan_reward_env(step=5, reward_scaling=False))
+    model = make_model(nan_reward_env(step=5, reward_scaling=False), reward_scaling=False)
     with pytest.raises(FloatingPointError, match=r"env step 20 .*replay_buffer.rewards \(slots \[4\]\)"):
         model.learn(30, callback=ResumableCheckpointCallback(20, tmp_path, episode_end_wait=0))
     assert not find_checkpoints(tmp_path) and not list(tmp_path.glob(f"{TMP_PREFIX}*"))

@@ -17,7 +17,7 @@ def n_params(params):
 
 
 @pytest.mark.parametrize("action_dim", [1, 6, 21])
-def test_parameter_count_matches_spec(action_dim):
+def test_parameter_count_matches_recipe(action_dim):
     policy = make_policy(action_dim)
     total = n_params([*policy.actor.parameters(), *policy.critic.parameters()])
     assert total == 5_004_663 + 386 * action_dim

@@ -28,7 +28,7 @@ def channel_ln(x, ln):
 
 
 def reference_encoder(enc, images):
-    """The spec's encoder written plainly in NCHW with explicit 1x1 convolutions."""
+    """The encoder of docs/recipe.md, Encoder, written plainly in NCHW with explicit 1x1 convolutions."""
     x = images.float() / 255.0 - 0.5
     x = channel_ln(x, enc.input_norm.norm)
     x = F.max_pool2d(
@@ -106,7 +106,7 @@ def test_residual_mlp_structure():
     block = mlp[2]
     expected = mlp[3](h + block.fc2(F.relu(block.fc1(block.norm(h)))))
     th.testing.assert_close(mlp(x), expected)
-    assert sum(p.numel() for p in mlp.parameters()) == 235008  # spec's actor trunk
+    assert sum(p.numel() for p in mlp.parameters()) == 235008  # the actor trunk of docs/recipe.md, Predictor heads
 
 
 def test_shift_and_l2_norm():

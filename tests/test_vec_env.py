@@ -1,4 +1,5 @@
-"""VecReturnScaling against the spec's formula and SB3's replay sampling; frame stacking; VecPixelObservation."""
+"""VecReturnScaling against the formula of docs/recipe.md, Reward scaling, and SB3's replay sampling; frame
+stacking; VecPixelObservation."""
 
 from collections import deque
 from typing import Any
@@ -58,10 +59,11 @@ def scripted_venv(steps: int = 200, lengths: tuple[tuple[int, ...], ...] = ((7, 
     )
 
 
-def spec_scaled_rewards(
+def recipe_scaled_rewards(
     rewards: np.ndarray, dones: np.ndarray, gamma: float, epsilon: float = 1e-8, bound: float = 5.0
 ) -> tuple[np.ndarray, list[str]]:
-    """The spec's formula written out: per-element Welford updates, count starting at 1e-4 (mean 0, var 1)."""
+    """The formula of docs/recipe.md, Reward scaling, written out: per-element Welford updates, count starting
+    at 1e-4 (mean 0, var 1)."""
     n_envs = rewards.shape[1]
     returns, done_prev = np.zeros(n_envs), np.ones(n_envs)
     count, mean, m2, abs_max = 1e-4, 0.0, 1e-4, 0.0
@@ -81,7 +83,7 @@ def spec_scaled_rewards(
     return scaled, branches
 
 
-def test_return_scaling_matches_the_specs_formula():
+def test_return_scaling_matches_the_recipes_formula():
     gamma, steps = 0.97, 200
     venv = VecReturnScaling(scripted_venv(steps), gamma=gamma)
     observations = venv.reset()
@@ -92,7 +94,7 @@ def test_return_scaling_matches_the_specs_formula():
         raw.append(venv.get_original_reward())
         dones.append(done)
         scaled.append(reward)
-    expected, branches = spec_scaled_rewards(np.array(raw), np.array(dones), gamma)
+    expected, branches = recipe_scaled_rewards(np.array(raw), np.array(dones), gamma)
     assert {"std", "abs_max"} <= set(branches)  # the script exercises both sides of the max
     np.testing.assert_allclose(np.array(scaled), expected, rtol=1e-6)
     np.testing.assert_array_equal(np.array(raw)[:, 0], scripted_rewards(steps + 1, seed=0)[:steps].astype(np.float32))

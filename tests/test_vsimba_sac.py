@@ -56,7 +56,7 @@ def head_outputs(head, feats, actions):
 
 
 def reference_update(policy, log_alpha, batch, target_entropy, tau, lr):
-    """One V-Simba update written out plainly (spec, "Who trains what" and "Losses")."""
+    """One V-Simba update written out plainly (docs/recipe.md, Who trains what and Losses)."""
     enc, actor, qnets, target = policy.encoder, policy.actor, policy.critic.q_networks, policy.critic_target
     support = qnets.support
     hp = dict(lr=lr, weight_decay=1e-2, betas=(0.9, 0.999), eps=1e-8)
@@ -245,8 +245,8 @@ def test_bad_inputs():
     with pytest.raises(AssertionError, match="Box"):
         VSimbaSAC("CnnPolicy", Discrete(), buffer_size=10)
     env = RandomImageEnv()
-    with pytest.raises(ValueError, match="gSDE"):
-        CnnPolicy(env.observation_space, env.action_space, lambda _: 1e-4, use_sde=True)
+    with pytest.raises(ValueError, match="only configures gSDE"):  # gSDE itself works: tests/test_sac_compat.py
+        CnnPolicy(env.observation_space, env.action_space, lambda _: 1e-4, log_std_init=-2.0)
 
 
 def test_a_vsimba_env_id_warns_that_sb3_builds_it_without_the_recipe():
@@ -308,7 +308,8 @@ def test_non_finite_reward_is_named():
     batch = fixed_batch(model)
     batch.rewards[0] = float("nan")
     model.replay_buffer.sample = lambda *args, **kwargs: batch
-    with pytest.raises(FloatingPointError, match=r"critic_loss; non-finite parameters in: encoder, critic"):
+    expected = r"critic_loss, target_clip_fraction; non-finite parameters in: encoder, critic"
+    with pytest.raises(FloatingPointError, match=expected):
         model.train(1, 8)
 
 

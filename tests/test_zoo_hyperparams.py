@@ -47,7 +47,7 @@ def test_tasks_are_the_paper_29_plus_the_demos(algo):
 
 def test_vsimba_values_are_the_papers():
     entry = load("vsimba_sac")[PAPER_TASKS["dmc-medium"][0]]
-    # Table 3 and the spec, written out here independently of VSimbaSAC's defaults.
+    # Table 3 and docs/recipe.md, written out here independently of VSimbaSAC's defaults.
     assert entry["policy"] == "CnnPolicy"
     assert entry["n_timesteps"] * 2 == 1_000_000  # 1M environment steps at action repeat 2
     assert entry["frame_stack"] == 3 and entry["reward_scaling"] is True
@@ -108,7 +108,7 @@ def read_config(monkeypatch, argv: list[str]) -> dict:
 def test_gamma_is_the_suites_heuristic(monkeypatch, algo, group, gamma):
     env_id = PAPER_TASKS[group][0]
     seen = read_config(monkeypatch, ["--algo", algo, "--env", env_id])
-    assert seen["processed"]["gamma"] == pytest.approx(gamma)  # the spec's values
+    assert seen["processed"]["gamma"] == pytest.approx(gamma)  # docs/recipe.md, Discount heuristic
     assert seen["saved"]["gamma"] == seen["processed"]["gamma"]  # written to the run's config.yml
     assert seen["manager"].reward_scaling is (algo == "vsimba_sac")
     if algo == "sac":

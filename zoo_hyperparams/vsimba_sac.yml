@@ -1,4 +1,4 @@
-# rl-zoo3 hyperparameters of VSimbaSAC: the paper's single set for all 29 tasks (Table 3; docs vsimba-spec.md).
+# rl-zoo3 hyperparameters of VSimbaSAC: the paper's single set for all 29 tasks (Table 3; docs/recipe.md).
 # `sb3-vsimba train --env ID` reads this file; override a value with `--hyperparams key:value`.
 #
 # Not written here because sb3-vsimba's trainer sets them per task (sb3_vsimba.train.VSimbaExperimentManager):
@@ -13,7 +13,7 @@ vsimba/dmc-acrobot-swingup-v0: &vsimba
   policy: CnnPolicy
   n_timesteps: 500000         # agent steps = 1M environment steps at action repeat 2
   frame_stack: 3              # 3 RGB frames -> (9, 84, 84) uint8
-  reward_scaling: true        # the spec's VecReturnScaling, outermost (above the frame stack)
+  reward_scaling: true        # the paper's VecReturnScaling, outermost (above the frame stack)
   learning_rate: 1.0e-4       # AdamW, weight decay 1e-2 (VSimbaPolicy's default optimizer_kwargs)
   buffer_size: 1000000
   batch_size: 256

@@ -15,10 +15,11 @@ The paper puts architectures side by side under one SAC: only the networks chang
 The encoder is trained by the critic loss only and the actor reads detached features; the target network is the
 critic's trunk and Q-networks, without the encoder: DrQ-v2's own routing, which VSimbaPolicy already implements.
 
-DrQ-v2 is DDPG: its actor outputs only a mean, and those networks have ``7,258,190 + 3,073 * A`` parameters, the
-spec's count. A SAC actor needs a standard deviation: as in DrQ (Kostrikov et al. 2020, DrQ-v2's SAC predecessor)
-the last actor layer gets ``A`` more outputs, here a separate ``log_std = Linear(1024 -> A)`` head bounded to
-``[-10, 2]`` like V-Simba's (and DrQ's). That adds ``1,025 * A`` parameters: ``7,258,190 + 4,098 * A`` in all.
+DrQ-v2 is DDPG: its actor outputs only a mean, and those networks have ``7,258,190 + 3,073 * A`` parameters
+(docs/recipe.md, Parameter counts). A SAC actor needs a standard deviation: as in DrQ (Kostrikov et al. 2020, DrQ-v2's
+SAC predecessor) the last actor layer gets ``A`` more outputs, here a separate ``log_std = Linear(1024 -> A)`` head
+bounded to ``[-10, 2]`` like V-Simba's (and DrQ's). That adds ``1,025 * A`` parameters: ``7,258,190 + 4,098 * A`` in
+all.
 
 DrQ-v2 trains with Adam (no weight decay; V-Simba's weight decay is one of the components the paper adds), so the
 policy's default optimiser is AdamW with ``weight_decay=0``, i.e. Adam; VSimbaSAC's temperature uses it as well.
@@ -41,7 +42,10 @@ from sb3_vsimba.torch_layers import check_image_space
 
 def drqv2_init(module: nn.Module) -> None:
     """DrQ-v2's ``utils.weight_init``: orthogonal weights, gain 1 for linear layers and ``sqrt(2)`` (ReLU's gain) for
-    convolutions; zero biases."""
+    convolutions; zero biases.
+
+    :param module: a module, as ``nn.Module.apply`` passes it
+    """
     if isinstance(module, (nn.Linear, nn.Conv2d)):
         gain = nn.init.calculate_gain("relu") if isinstance(module, nn.Conv2d) else 1.0
         nn.init.orthogonal_(module.weight, gain=gain)
@@ -51,7 +55,12 @@ def drqv2_init(module: nn.Module) -> None:
 
 def check_pixel_space(observation_space: spaces.Space, normalized_image: bool, encoder_name: str) -> None:
     """V-Simba's image-space check (channel-first uint8 images; see
-    :func:`sb3_vsimba.torch_layers.check_image_space`), its errors naming ``encoder_name``."""
+    :func:`sb3_vsimba.torch_layers.check_image_space`), its errors naming ``encoder_name``.
+
+    :param observation_space: the space to check
+    :param normalized_image: the images are already scaled floats
+    :param encoder_name: the encoder named in the errors
+    """
     try:
         check_image_space(observation_space, normalized_image)
     except ValueError as error:
@@ -93,13 +102,24 @@ class DrQv2Encoder(BaseFeaturesExtractor):
 
 
 def drqv2_trunk(features_dim: int, trunk_dim: int = 50) -> nn.Sequential:
-    """DrQ-v2's per-head trunk ``Linear(features_dim -> trunk_dim)``, ``LayerNorm``, ``tanh``."""
+    """DrQ-v2's per-head trunk ``Linear(features_dim -> trunk_dim)``, ``LayerNorm``, ``tanh``.
+
+    :param features_dim: encoder output width
+    :param trunk_dim: trunk width (50)
+    :return: the trunk
+    """
     return nn.Sequential(nn.Linear(features_dim, trunk_dim), nn.LayerNorm(trunk_dim), nn.Tanh())
 
 
 def drqv2_mlp(input_dim: int, hidden_dim: int = 1024, output_dim: int | None = None) -> nn.Sequential:
     """DrQ-v2's two hidden layers ``Linear(input_dim -> h)``, ReLU, ``Linear(h -> h)``, ReLU, and the output layer
-    ``Linear(h -> output_dim)`` unless ``output_dim`` is ``None``."""
+    ``Linear(h -> output_dim)`` unless ``output_dim`` is ``None``.
+
+    :param input_dim: input width
+    :param hidden_dim: hidden width ``h`` (1024)
+    :param output_dim: output width, or ``None`` for the hidden layers only
+    :return: the MLP
+    """
     layers: list[nn.Module] = [
         nn.Linear(input_dim, hidden_dim),
         nn.ReLU(),
@@ -184,7 +204,11 @@ class DrQv2QNetworks(nn.Module):
         return self.expected(self(features, actions))
 
     def expected(self, outputs: th.Tensor) -> th.Tensor:
-        """Q-values ``(..., B)`` of head outputs ``(..., B, 1)``."""
+        """Q-values of head outputs.
+
+        :param outputs: ``(..., B, 1)`` head outputs
+        :return: ``(..., B)`` Q-values
+        """
         return outputs.squeeze(-1)
 
 

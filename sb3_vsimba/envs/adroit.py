@@ -1,4 +1,4 @@
-"""Adroit hand pixel tasks (gymnasium-robotics 1.4.2, ``AdroitHand{Door,Hammer,Pen}-v1``; spec, "Environments")."""
+"""Adroit hand pixel tasks (gymnasium-robotics 1.4.2, ``AdroitHand{Door,Hammer,Pen}-v1``; docs/recipe.md, Adroit)."""
 
 import gymnasium as gym
 
@@ -33,11 +33,13 @@ def make_adroit_env(
 
     :param task: ``"door"``, ``"hammer"`` or ``"pen"``
     :param sparse: reward = success (default) instead of gymnasium-robotics' dense reward
-    :param image_size: frame height and width (spec: 84)
+    :param image_size: frame height and width (84 in the paper, Appendix B)
     :param camera: camera name or id, default :data:`DEFAULT_CAMERA`
-    :param action_repeat: simulator steps per agent step, rewards summed (spec: 2)
-    :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
+    :param action_repeat: simulator steps per agent step, rewards summed (2 in the paper, Appendix E)
+    :param shadows: render shadows (the default); ``False`` renders faster on CPU but changes
+        the images (docs/recipe.md, Headless rendering)
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
+    :return: the pixel env
     """
     check_render_mode(render_mode)
     if task not in ADROIT_TASKS:

@@ -1,4 +1,4 @@
-"""DeepMind Control Suite pixel tasks, through shimmy's gymnasium port (spec, "Environments")."""
+"""DeepMind Control Suite pixel tasks, through shimmy's gymnasium port (docs/recipe.md, DeepMind Control Suite)."""
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +15,7 @@ from sb3_vsimba.envs.rendering import (
 )
 from sb3_vsimba.envs.wrappers import ActionRepeat, PixelObservation
 
-#: Camera per domain (spec): id 2 (``"y"``) for quadruped, 0 otherwise.
+#: Camera per domain (docs/recipe.md, DeepMind Control Suite): id 2 (``"y"``) for quadruped, 0 otherwise.
 DEFAULT_CAMERAS: dict[str, int] = {"quadruped": 2}
 
 
@@ -57,11 +57,13 @@ def make_dmc_env(
 
     :param domain: dm_control domain, e.g. ``"cartpole"``
     :param task: dm_control task, e.g. ``"swingup"``
-    :param image_size: frame height and width (spec: 84)
+    :param image_size: frame height and width (84 in the paper, Appendix B)
     :param camera: camera name or id; default :data:`DEFAULT_CAMERAS`, else 0
-    :param action_repeat: simulator steps per agent step, rewards summed (spec: 2)
-    :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
+    :param action_repeat: simulator steps per agent step, rewards summed (2 in the paper, Appendix E)
+    :param shadows: render shadows (the default); ``False`` renders faster on CPU but changes
+        the images (docs/recipe.md, Headless rendering)
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
+    :return: the pixel env
     """
     check_render_mode(render_mode)
     if (domain, task) not in DMC_TASKS:

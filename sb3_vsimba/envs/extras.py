@@ -1,9 +1,11 @@
 """Optional suite packages: imported when an env is made, with an install hint when missing."""
 
 import importlib
+import warnings
 from types import ModuleType
 
 from sb3_vsimba.envs.rendering import configure_mujoco_gl
+from sb3_vsimba.errors import MissingExtraError
 
 
 def import_extra(module: str, extra: str) -> ModuleType:
@@ -18,9 +20,12 @@ def import_extra(module: str, extra: str) -> ModuleType:
     """
     configure_mujoco_gl()
     try:
-        return importlib.import_module(module)
+        with warnings.catch_warnings():
+            # dm_control initialises GLFW at import; without a display it warns, and check_rendering's error says why.
+            warnings.filterwarnings("ignore", module="glfw")
+            return importlib.import_module(module)
     except ImportError as error:
-        raise ImportError(
+        raise MissingExtraError(
             f"This environment needs {module!r}, which is not installed: run `pip install 'sb3-vsimba[{extra}]'` "
             f"(import failed with: {error})"
         ) from error

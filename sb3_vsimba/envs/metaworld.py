@@ -1,4 +1,4 @@
-"""Meta-World v3 pixel tasks (metaworld 3.1.1, ``Meta-World/MT1``; spec, "Environments")."""
+"""Meta-World v3 pixel tasks (metaworld 3.1.1, ``Meta-World/MT1``; docs/recipe.md, Meta-World)."""
 
 from typing import Any, SupportsFloat
 
@@ -10,7 +10,7 @@ from sb3_vsimba.envs.registration import ACTION_REPEAT, METAWORLD_TASKS, unknown
 from sb3_vsimba.envs.rendering import check_render_mode, make_mujoco_pixel_env
 from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservation, SuccessReward
 
-#: The spec's camera: ``corner2`` moved to this position (where the built-in ``corner4`` sits).
+#: The camera of docs/recipe.md, Meta-World: ``corner2`` moved to this position (where the built-in ``corner4`` sits).
 CORNER2_POSITION = (0.75, 0.075, 0.7)
 
 #: Seed of the 50 goal/object variations MT1 draws a task from at every reset. Fixed, so that
@@ -22,7 +22,7 @@ class MetaWorldEnv(gym.Env):
     """A ``Meta-World/MT1`` env behind a plain gymnasium boundary: upright frames, seeding ``reset``.
 
     Meta-World's corner cameras are defined upside down: their image-up axis points below the
-    horizon, so their frames come out rotated 180 degrees (spec). This env rotates them back,
+    horizon, so their frames come out rotated 180 degrees (docs/recipe.md, Meta-World). This env rotates them back,
     deciding from the camera's orientation at reset rather than from its name. Meta-World's own
     ``reset`` ignores ``seed``; this env seeds Meta-World's generator instead, which is the one
     MT1's task selection draws the goal/object variation from.
@@ -88,11 +88,13 @@ def make_metaworld_env(
 
     :param task: a Meta-World v3 task name without ``-v3``, e.g. ``"hammer"``
     :param sparse: reward = success in {0, 1} instead of Meta-World's shaped reward
-    :param image_size: frame height and width (spec: 84)
+    :param image_size: frame height and width (84 in the paper, Appendix B)
     :param camera: camera name or id; the default ``"corner2"`` is moved to :data:`CORNER2_POSITION`
-    :param action_repeat: simulator steps per agent step, rewards summed (spec: 2)
-    :param shadows: render shadows (default, the spec's images); ``False`` is 1.5-5x faster on CPU
+    :param action_repeat: simulator steps per agent step, rewards summed (2 in the paper, Appendix E)
+    :param shadows: render shadows (the default); ``False`` renders faster on CPU but changes
+        the images (docs/recipe.md, Headless rendering)
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
+    :return: the pixel env
     """
     check_render_mode(render_mode)
     if task not in METAWORLD_TASKS:

@@ -1,4 +1,4 @@
-"""Environment ids ``vsimba/<suite>-<task>-v0`` and the paper's 29 tasks (spec, "Environments").
+"""Environment ids ``vsimba/<suite>-<task>-v0`` and the paper's 29 tasks (docs/recipe.md, Environment pipeline).
 
 Registering imports no simulator: the entry points are ``"module:function"`` strings that gymnasium
 imports when an env is made. The task lists below are written out so that registration stays cheap;
@@ -13,9 +13,11 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
+from sb3_vsimba.errors import InvalidValueError
+
 NAMESPACE = "vsimba"
 
-#: Simulator steps per agent step (spec: action repeat 2 with summed rewards).
+#: Simulator steps per agent step (paper, Appendix E: action repeat 2; the rewards are summed).
 ACTION_REPEAT = 2
 
 #: dm_control.suite.ALL_TASKS without ``lqr`` (unbounded actions and no time limit: no pixel task).
@@ -73,22 +75,27 @@ class SuiteInfo:
     success_metric: bool
 
     def episode_length(self, action_repeat: int = ACTION_REPEAT) -> int:
-        """Agent steps per episode: the last agent step may end early when the limit falls inside it."""
+        """Agent steps per episode: the last agent step may end early when the limit falls inside it.
+
+        :param action_repeat: simulator steps per agent step
+        :return: the episode length in agent steps
+        """
         if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
-            raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
+            raise InvalidValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
         return math.ceil(self.env_steps_per_episode / action_repeat)
 
 
-# DMC: 1000 steps, stack padded with the reset frame; Meta-World: 500 steps, zero padded (spec).
-# Adroit's padding is not fixed by the spec: we follow DrQ-v2's convention (copies of the reset
-# frame), which the Adroit pixel baselines built on DrQ-v2 inherit.
+#: Each suite's :class:`SuiteInfo`. DMC: 1000 steps, stack padded with the reset frame; Meta-World: 500 steps, zero
+#: padded; Adroit: 200 steps, padded with the reset frame (docs/recipe.md, Environment pipeline). The paper leaves
+#: Adroit's padding open; this is DrQ-v2's convention, which the Adroit pixel baselines built on DrQ-v2 inherit.
 SUITES: dict[str, SuiteInfo] = {
     "dmc": SuiteInfo("dmc", 1000, "reset", False),
     "metaworld": SuiteInfo("metaworld", 500, "zeros", True),
     "adroit": SuiteInfo("adroit", 200, "reset", True),
 }
 
-#: The paper's 29 pixel tasks, grouped by benchmark (spec, "Environments").
+#: The paper's 29 pixel tasks, grouped by benchmark (paper, Appendix E; docs/recipe.md, DeepMind Control Suite,
+#: Meta-World and Adroit).
 PAPER_TASKS: dict[str, tuple[str, ...]] = {
     "dmc-medium": tuple(
         f"{NAMESPACE}/dmc-{task}-v0"
@@ -158,23 +165,26 @@ _SPECS = _specs()
 ENV_IDS: tuple[str, ...] = tuple(_SPECS)
 
 
-def unknown_name_error(kind: str, name: str, known: Iterable[str]) -> ValueError:
-    """A ``ValueError`` for an unknown name that lists the closest known ones.
+def unknown_name_error(kind: str, name: str, known: Iterable[str]) -> InvalidValueError:
+    """A ``ValueError`` (a user error, :class:`~sb3_vsimba.errors.InvalidValueError`) for an unknown name that lists
+    the closest known ones.
 
     :param kind: what was looked up, e.g. ``"V-Simba env id"``
     :param name: the name given
     :param known: the valid names
+    :return: the error, to raise
     """
     known = list(known)
     matches = difflib.get_close_matches(name, known, n=5, cutoff=0.6)
     hint = f" Did you mean: {', '.join(matches)}?" if matches else f" Known: {', '.join(known[:10])}, ..."
-    return ValueError(f"Unknown {kind} {name!r}.{hint}")
+    return InvalidValueError(f"Unknown {kind} {name!r}.{hint}")
 
 
 def suite_info(env_id: str) -> SuiteInfo:
     """The suite a V-Simba id belongs to (episode length, frame padding, success metric).
 
     :param env_id: a registered ``vsimba/...`` id
+    :return: the suite's :class:`SuiteInfo`
     :raises ValueError: naming the closest ids when ``env_id`` is not one
     """
     if env_id not in _SPECS:

@@ -1,15 +1,17 @@
 """Headless MuJoCo rendering: the ``MUJOCO_GL`` default, a GL probe, camera and image-size checks, and the
 checks and ``gym.make`` the suite factories share.
 
-Rendering is 95-99% of a pixel env step's cost on CPU (spec, "Environments"), and it is the part
+Rendering is most of a pixel env step's cost on CPU (docs/recipe.md, Headless rendering), and it is the part
 that fails on a fresh headless machine. MuJoCo and dm_control read ``MUJOCO_GL`` once, when their
 GL modules are imported, so the default has to be in place before that import: the suite
 factories call :func:`configure_mujoco_gl` before they import their simulator, and
 ``import sb3_vsimba`` calls it too, so that user code importing MuJoCo afterwards gets it as well.
 """
 
+import gc
 import os
 import sys
+import traceback
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -97,6 +99,22 @@ def _install_hint(backend: str) -> str:
     )
 
 
+def _drop_half_built(error: BaseException) -> None:
+    """Free the objects of a failed probe now, without their ``__del__`` errors.
+
+    A ``mujoco.Renderer`` or ``GLContext`` whose ``__init__`` failed is kept alive by the traceback's frames, and its
+    ``__del__`` fails on attributes ``__init__`` never set ("Exception ignored in ... __del__" at exit). The traceback
+    keeps its lines (``--debug`` shows them); only the frames' local variables go.
+    """
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        traceback.clear_frames(error.__traceback__)
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
 def check_rendering() -> str:
     """Render one frame of an empty MuJoCo model to prove that offscreen GL works here.
 
@@ -116,7 +134,9 @@ def check_rendering() -> str:
         import mujoco
 
         model = mujoco.MjModel.from_xml_string("<mujoco/>")
-        renderer = mujoco.Renderer(model, height=8, width=8)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module="glfw")  # GLFW warns its failures too; the error below says it
+            renderer = mujoco.Renderer(model, height=8, width=8)
         try:
             renderer.update_scene(mujoco.MjData(model))
             renderer.render()
@@ -125,6 +145,7 @@ def check_rendering() -> str:
     # The probe is the only thing in this block, so any failure in it is a GL failure; backends
     # raise ImportError, AttributeError, RuntimeError, mujoco.FatalError or OpenGL errors.
     except Exception as error:
+        _drop_half_built(error)
         raise RenderingUnavailableError(
             f"MuJoCo cannot render offscreen with MUJOCO_GL={backend or '(unset)'}: "
             f"{type(error).__name__}: {error}. {_install_hint(backend)}"
@@ -136,7 +157,7 @@ def check_rendering() -> str:
 def check_image_size(image_size: int, max_width: int | None = None, max_height: int | None = None) -> int:
     """Validate a square frame size.
 
-    :param image_size: frame height and width in pixels (the spec uses 84)
+    :param image_size: frame height and width in pixels (the paper uses 84)
     :param max_width: the model's offscreen framebuffer width, when the renderer cannot grow it
     :param max_height: the model's offscreen framebuffer height, likewise
     :return: ``image_size`` as an ``int``

@@ -1,4 +1,4 @@
-"""Suite-independent gymnasium wrappers of the pixel pipeline (spec, "Environments").
+"""Suite-independent gymnasium wrappers of the pixel pipeline (docs/recipe.md, Environment pipeline).
 
 Per environment, the suite factories build
 ``simulator -> suite adapter -> ActionRepeat -> [SuccessReward] -> EpisodeSuccess -> PixelObservation``.
@@ -13,7 +13,11 @@ from gymnasium import spaces
 
 
 def frame_space(image_size: int) -> spaces.Box:
-    """The observation space of one channel-first RGB frame: ``Box(0, 255, (3, H, W), uint8)``."""
+    """The observation space of one channel-first RGB frame: ``Box(0, 255, (3, H, W), uint8)``.
+
+    :param image_size: frame height and width ``H = W``
+    :return: the frame space
+    """
     return spaces.Box(low=0, high=255, shape=(3, image_size, image_size), dtype=np.uint8)
 
 
@@ -23,6 +27,7 @@ def to_channel_first(frame: Any, shape: tuple[int, ...]) -> np.ndarray:
     :param frame: what ``render()`` returned
     :param shape: the expected channel-first shape, checked so that a renderer configured with
         another size fails here rather than in the policy
+    :return: the channel-first frame
     """
     if not isinstance(frame, np.ndarray) or frame.ndim != 3:
         raise TypeError(
@@ -39,7 +44,7 @@ def to_channel_first(frame: Any, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class ActionRepeat(gym.Wrapper):
-    """Repeat each action ``repeat`` times and sum the rewards (spec: action repeat 2).
+    """Repeat each action ``repeat`` times and sum the rewards (docs/recipe.md, Environment pipeline).
 
     The episode ends at the first sub-step that terminates or truncates. The returned ``info`` is
     the last sub-step's, except that its ``"success"`` (when the suite reports one) is whether any
@@ -70,7 +75,7 @@ class ActionRepeat(gym.Wrapper):
 
 
 class SuccessReward(gym.Wrapper):
-    """Sparse reward: 1 if the task succeeded during this agent step, else 0 (spec: reward = success).
+    """Sparse reward: 1 if the task succeeded during this agent step, else 0 (docs/recipe.md, Environment pipeline).
 
     Placed outside :class:`ActionRepeat`, so the reward stays in {0, 1} per agent step rather than
     counting sub-steps.
@@ -85,9 +90,11 @@ class EpisodeSuccess(gym.Wrapper):
     """Put ``info["is_success"]``, whether success was reached so far in this episode, in every info.
 
     The paper's success rate counts an episode as a success if success was reached at any step
-    (spec, "Metrics"), while SB3's ``EvalCallback`` and ``Monitor(info_keywords=...)`` read
+    (docs/recipe.md, Evaluation protocol), while SB3's ``EvalCallback`` and ``Monitor(info_keywords=...)`` read
     ``is_success`` from the last info of the episode only; carrying the running "any" makes the two
     agree. ``info["success"]`` (this step's success) is left as the suite reports it.
+
+    :param env: the environment to wrap (its infos carry ``"success"``)
     """
 
     def __init__(self, env: gym.Env) -> None:

@@ -1,0 +1,165 @@
+"""Loading a checkpoint into a new model and continuing its run."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import pickle
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_vsimba.checkpoints.callback_state import _restore_callbacks, callback_tree, resume_callbacks
+from sb3_vsimba.checkpoints.layout import (
+    MODEL_FILE,
+    REPLAY_BUFFER_FILE,
+    RETURNS_FILE,
+    STATE_FILE,
+    VEC_NORMALIZE_FILE,
+    Checkpoint,
+    latest_checkpoint,
+)
+from sb3_vsimba.checkpoints.rng import episode_seeds, restart_episodes, set_rng_states
+
+
+def _import_algorithm(path: str) -> type[BaseAlgorithm]:
+    module, _, qualname = path.partition(":")
+    value: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _restore_vec_normalize(model: BaseAlgorithm, checkpoint: Checkpoint) -> None:
+    """Copy the checkpoint's ``VecNormalize`` statistics into the env's wrapper of the same class."""
+    target = model.get_vec_normalize_env()
+    path = checkpoint.path / VEC_NORMALIZE_FILE
+    if not path.exists():
+        if target is not None:
+            raise ValueError(
+                f"The env has a {type(target).__name__} but the run had none ({checkpoint.path}): build the env "
+                "as the run did (make_vsimba_env(..., reward_scaling=False))."
+            )
+        return
+    with open(path, "rb") as file:
+        saved: VecNormalize = pickle.load(file)
+    if target is None or type(target) is not type(saved):
+        raise ValueError(
+            f"The run normalised rewards with {type(saved).__name__} ({checkpoint.path}); the env given has "
+            f"{type(target).__name__ if target else 'none'}: build it as the run did (make_vsimba_env(...) has "
+            "VecReturnScaling outermost)."
+        )
+    returns = np.load(checkpoint.path / RETURNS_FILE)
+    if returns.shape != target.returns.shape:
+        raise ValueError(
+            f"The run had {len(returns)} envs, the env given has {target.num_envs}: build it as the run did"
+        )
+    # Only the statistics the wrapper keeps (VecNormalize has no obs_rms with norm_obs=False).
+    for name in ("obs_rms", "ret_rms"):
+        if name in vars(saved):
+            setattr(target, name, vars(saved)[name])
+    target.returns = returns
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    env: GymEnv,
+    callback: MaybeCallback = None,
+    device: th.device | str = "auto",
+    algorithm: type[BaseAlgorithm] | None = None,
+    custom_objects: dict[str, Any] | None = None,
+) -> tuple[BaseAlgorithm, dict[str, Any]]:
+    """Restore a run from a checkpoint without training: the model with its replay buffer, reward-scaling
+    statistics, restarted episodes and RNG states, and the states of ``callback``. Call ``learn()`` next with
+    ``reset_num_timesteps=False`` and the same ``callback`` (:func:`resume` does), without drawing random numbers
+    in between, or the continuation is not exact.
+
+    :param path: a checkpoint folder, or the folder of a :class:`ResumableCheckpointCallback` (its newest one)
+    :param env: the training env, built as the run built it (same wrappers, number of envs)
+    :param callback: the run's callbacks, new instances built as the run built them
+    :param device: torch device of the model
+    :param algorithm: the model class; ``None``: the one recorded in the checkpoint
+    :param custom_objects: passed to ``load`` (objects to replace when unpickling)
+    :return: the model and the checkpoint's saved state (``num_timesteps``, ``total_timesteps``, ...)
+    """
+    checkpoint = latest_checkpoint(path)
+    with open(checkpoint.path / STATE_FILE, "rb") as file:
+        state = pickle.load(file)
+    algorithm = algorithm or _import_algorithm(checkpoint.manifest["algorithm"])
+    model = algorithm.load(checkpoint.path / MODEL_FILE, env=env, device=device, custom_objects=custom_objects)
+    if model.num_timesteps != state["num_timesteps"]:
+        raise ValueError(
+            f"{checkpoint.path}: the model has {model.num_timesteps} steps, the state file {state['num_timesteps']}: "
+            "the checkpoint is inconsistent"
+        )
+    if (checkpoint.path / REPLAY_BUFFER_FILE).exists():
+        model.load_replay_buffer(checkpoint.path / REPLAY_BUFFER_FILE)  # type: ignore[attr-defined]
+        n_envs = model.replay_buffer.n_envs  # type: ignore[attr-defined]
+        if n_envs != model.n_envs:
+            raise ValueError(
+                f"The run had {n_envs} env(s), the env given has {model.n_envs}: build it as the run did "
+                f"({checkpoint.path})"
+            )
+    callbacks = callback_tree(callback)
+    _restore_callbacks(callbacks, state["callbacks"], checkpoint.path)
+    _restore_vec_normalize(model, checkpoint)
+    n_eval = sum(isinstance(c, EvalCallback) for c in callbacks)
+    restart_episodes(model, episode_seeds(state["seed"], state["num_timesteps"], n_eval), callbacks)
+    set_rng_states(model, state["rng"])
+    return model, state
+
+
+def resume(
+    path: str | os.PathLike,
+    env: GymEnv,
+    total_timesteps: int | None = None,
+    callback: MaybeCallback = None,
+    log_interval: int | None = None,
+    tb_log_name: str | None = None,
+    progress_bar: bool = False,
+    device: th.device | str = "auto",
+    algorithm: type[BaseAlgorithm] | None = None,
+    custom_objects: dict[str, Any] | None = None,
+) -> BaseAlgorithm:
+    """Continue a run from its newest complete checkpoint until ``total_timesteps`` (the run's x-axis).
+
+    With a fixed seed on CPU, the resumed run computes what the uninterrupted run computed after that checkpoint
+    (bitwise: tested). The callbacks are new instances; their evaluations and counters are restored.
+
+    :param path: the ``save_path`` of the run's :class:`ResumableCheckpointCallback`, or one checkpoint folder
+    :param env: the training env, built as the run built it
+    :param total_timesteps: the run's total agent steps; ``None``: the interrupted ``learn()`` call's
+    :param callback: the run's callbacks (a :class:`ResumableCheckpointCallback` among them keeps checkpointing)
+    :param log_interval: ``learn()``'s; ``None``: the interrupted call's
+    :param tb_log_name: ``learn()``'s; ``None``: the interrupted call's (so tensorboard continues its run folder)
+    :param progress_bar: show a progress bar
+    :param device: torch device of the model
+    :param algorithm: the model class; ``None``: the one recorded in the checkpoint
+    :param custom_objects: passed to ``load``
+    :return: the trained model
+    """
+    model, state = load_checkpoint(path, env, callback, device, algorithm, custom_objects)
+    total = state["total_timesteps"] if total_timesteps is None else total_timesteps
+    remaining = total - model.num_timesteps
+    if remaining <= 0:
+        return model
+    learn_arguments = {**state["learn_arguments"]}
+    if log_interval is not None:
+        learn_arguments["log_interval"] = log_interval
+    # A new tb_log_name asks for a new folder; otherwise the run continues its own.
+    same_name = tb_log_name is None or tb_log_name == learn_arguments.get("tb_log_name")
+    if tb_log_name is not None:
+        learn_arguments["tb_log_name"] = tb_log_name
+    log_dirs = state.get("tensorboard_dirs") if same_name else None
+    return model.learn(
+        remaining,
+        callback=resume_callbacks(callback, model.num_timesteps, log_dirs),
+        reset_num_timesteps=False,
+        progress_bar=progress_bar,
+        **learn_arguments,
+    )

@@ -1,0 +1,25 @@
+"""Errors in what the user asked for, as opposed to bugs.
+
+The ``sb3-vsimba`` command (:mod:`sb3_vsimba.cli`) prints a user error as one line, ``sb3-vsimba: error: ...``, and
+exits with status 2; any other exception is a bug and keeps its traceback. The user errors are :class:`UsageError`
+and its subclasses, plus the failed pre-flight checks that :data:`sb3_vsimba.cli.USER_ERRORS` lists.
+
+The subclasses also derive from the builtin type that the raising function documents, so that ``except ValueError``
+and ``except FileNotFoundError`` keep working for Python callers.
+"""
+
+
+class UsageError(Exception):
+    """A mistake in the command line or the configuration: the message names the problem and the fix."""
+
+
+class InvalidValueError(UsageError, ValueError):
+    """An unknown name (env id, task, algorithm) or an option or hyperparameter value out of range."""
+
+
+class InputNotFoundError(UsageError, FileNotFoundError):
+    """A file or folder the user named does not exist or holds nothing usable (e.g. a log folder without runs)."""
+
+
+class MissingExtraError(UsageError, ImportError):
+    """An optional dependency of what was asked for is not installed: the message names the sb3-vsimba extra."""

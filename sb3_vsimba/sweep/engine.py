@@ -1,0 +1,386 @@
+"""Ray as the sweep's engine: one Ray task per run, each running one ``sb3-vsimba train`` process.
+
+Ray places the tasks by their resources (CPUs, a GPU fraction, memory), so a node never holds more runs than
+its cores, GPUs and RAM do; it retries a task whose process or worker died (``max_retries``, with
+``retry_exceptions`` for a ``train`` that exits with an error). Each attempt continues from the run's newest
+checkpoint through ``train --resume``. The train process gets the kernel's parent-death signal, so killing the
+Ray worker (or losing it) also kills the run, and its own session, so the terminal's Ctrl-C reaches only the
+driver, which then cancels the tasks.
+"""
+
+import math
+import os
+import platform
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+from sb3_vsimba.sweep.grid import PROCESS_MARGIN, RunSpec, describe, format_bytes, parse_bytes, plan_runs
+from sb3_vsimba.sweep.state import (
+    DONE_FILE,
+    LOG_FILE,
+    RUN_FILE,
+    SWEEP_FILE,
+    RunStatus,
+    is_done,
+    log_tail,
+    newest_checkpoint_steps,
+    read_json,
+    run_status,
+    status_table,
+    update_state,
+    write_json,
+)
+
+#: Environment variables that set the thread pools of torch, OpenMP and the BLAS libraries.
+THREAD_VARIABLES: tuple[str, ...] = (
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+)
+
+#: Object store of the embedded local Ray: the tasks pass only small dicts, the runs write to disk.
+LOCAL_OBJECT_STORE_BYTES = 128 * 2**20
+
+# Run by the train process before it becomes `python -m sb3_vsimba.cli train ...`: PR_SET_PDEATHSIG survives
+# execve, so the run dies with the Ray worker that started it (Linux; elsewhere the run outlives a killed worker).
+_LAUNCHER = """
+import ctypes, os, signal, sys
+try:
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+except (AttributeError, OSError):
+    pass
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(137)
+os.execv(sys.executable, [sys.executable, "-m", "sb3_vsimba.cli", "train", *sys.argv[2:]])
+"""
+
+
+class RunFailed(RuntimeError):
+    """A ``train`` process that exited with an error or was killed."""
+
+
+def _ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("The sweep runs on Ray: pip install 'sb3-vsimba[sweep]' (a pinned ray).") from None
+    return ray
+
+
+def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, Any]:
+    """One attempt at a run (the body of its Ray task): ``train``, or ``train --resume`` from its newest checkpoint.
+
+    :param run: the run (:meth:`RunSpec.to_dict`)
+    :param threads: torch / OpenMP / BLAS threads (its CPU share)
+    :param use_gpu: whether it has a GPU share (without one, CUDA devices are hidden from it)
+    :return: the attempt's number and the steps it resumed from
+    :raises RunFailed: when ``train`` exits with an error or is killed, with its last log lines
+    """
+    folder, run_dir = Path(run["folder"]), Path(run["run_dir"])
+    attempt = int(read_json(folder / RUN_FILE).get("attempts", 0)) + 1
+    resumed_from = newest_checkpoint_steps(run_dir)
+    args = [*run["train_args"], "--num-threads", str(threads)]
+    if resumed_from is not None:
+        args += ["--resume", str(run_dir)]
+    else:
+        # Killed before its first checkpoint: start again; rl-zoo would put a new run beside the partial one.
+        for path in (run_dir, folder / "tb"):
+            shutil.rmtree(path, ignore_errors=True)
+    env = {**os.environ, **dict.fromkeys(THREAD_VARIABLES, str(threads))}
+    env.setdefault("MUJOCO_GL", "egl")
+    if not use_gpu:
+        env["CUDA_VISIBLE_DEVICES"] = ""
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / LOG_FILE).open("ab") as log:
+        header = f"\n=== attempt {attempt} on {platform.node()}, {time.ctime()}: sb3-vsimba train {shlex.join(args)}\n"
+        log.write(header.encode())
+        log.flush()
+        process = subprocess.Popen(
+            [sys.executable, "-c", _LAUNCHER, str(os.getpid()), *args],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+        update_state(
+            folder,
+            state="running",
+            attempts=attempt,
+            pid=process.pid,
+            worker_pid=os.getpid(),
+            host=platform.node(),
+            started_at=time.time(),
+            start_steps=resumed_from or 0,
+            error=None,
+        )
+        try:
+            code = process.wait()
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    final_model = run_dir / f"{run_dir.name.rsplit('_', 1)[0]}.zip"
+    if code != 0 or not final_model.is_file():
+        reason = f"exited with code {code}" if code >= 0 else f"was killed by {signal.Signals(-code).name}"
+        if code == 0:
+            reason = f"ended without writing {final_model.name}"
+        error = f"attempt {attempt}: train {reason}"
+        update_state(folder, state="queued", error=error)
+        raise RunFailed(error + "; its last lines:\n" + "\n".join(log_tail(folder)))
+    write_json(folder / DONE_FILE, {"finished_at": time.time(), "attempts": attempt, "host": platform.node()})
+    update_state(folder, state="done", error=None)
+    return {"attempt": attempt, "resumed_from": resumed_from}
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast (Ray would wait for minutes) when a ``HOST:PORT`` or ``ray://HOST:PORT`` address does not answer."""
+    if address == "auto":
+        return
+    parsed = urlparse(address if "://" in address else f"ray://{address}")
+    if parsed.hostname is None or parsed.port is None:
+        raise ValueError(f"Bad --address {address!r}: write auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((parsed.hostname, parsed.port), timeout=timeout).close()
+    except OSError as error:
+        raise ConnectionError(
+            f"No Ray cluster answers at --address {address} ({error}). Start one with `ray start --head` on that "
+            "machine (it prints the address), check the host and port, or leave --address out for a local Ray."
+        ) from None
+
+
+def connect(address: str | None) -> None:
+    """Start an embedded local Ray (``address=None``) or join the cluster at ``address``.
+
+    :raises ConnectionError: when no cluster answers at ``address``
+    """
+    ray = _ray()
+    if address is None:
+        ray.init(
+            address="local",
+            include_dashboard=False,
+            object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+            log_to_driver=False,
+        )
+        return
+    _check_reachable(address)
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except ConnectionError as error:
+        raise ConnectionError(
+            f"Cannot join a Ray cluster at --address {address}: {error}. Start one with `ray start --head`, or "
+            "leave --address out for a local Ray."
+        ) from None
+
+
+def check_resources(cpus: float, gpus: float, memory: int) -> None:
+    """Raise before any run starts when one run needs more than the largest node of the cluster has.
+
+    :raises ValueError: naming the resource, the largest node's amount and the option to change
+    """
+    nodes = [node["Resources"] for node in _ray().nodes() if node.get("Alive")]
+    needs = (
+        ("CPU", cpus, "--cpus-per-run", str),
+        ("GPU", gpus, "--gpus-per-run", str),
+        ("memory", memory, "--memory-per-run (or a smaller replay: --hyperparams buffer_size:N)", format_bytes),
+    )
+    for resource, need, option, show in needs:
+        most = max((node.get(resource, 0) for node in nodes), default=0)
+        if need > most:
+            raise ValueError(
+                f"A run needs {show(need)} {resource}, more than any node of the Ray cluster has (the largest: "
+                f"{show(most)}): lower {option}, or add a larger node."
+            )
+
+
+@dataclass
+class SweepResult:
+    """What a sweep did.
+
+    :param storage: its folder
+    :param runs: every run of the grid
+    :param started: keys of the runs this invocation submitted (finished runs are skipped)
+    :param statuses: the final status of every run
+    :param interrupted: whether Ctrl-C stopped it
+    """
+
+    storage: Path
+    runs: list[RunSpec]
+    started: list[str] = field(default_factory=list)
+    statuses: list[RunStatus] = field(default_factory=list)
+    interrupted: bool = False
+
+    @property
+    def failed(self) -> list[str]:
+        """Keys of the failed runs."""
+        return [status.key for status in self.statuses if status.state == "failed"]
+
+
+def _record_grid(storage: Path, runs: Sequence[RunSpec], argv: Sequence[str] | None) -> None:
+    """Write ``sweep.json``; refuse a run whose folder holds another command's run (its results would mix)."""
+    for run in runs:
+        recorded = read_json(run.folder / RUN_FILE).get("train_args")
+        if recorded is not None and list(recorded) != list(run.train_args):
+            raise ValueError(
+                f"{run.folder} holds run {run.key} made with other train arguments:\n  {shlex.join(recorded)}\n"
+                f"not\n  {shlex.join(run.train_args)}\nUse another --storage for the new configuration, or delete "
+                "that folder to run it again."
+            )
+    grid = read_json(storage / SWEEP_FILE)
+    known = {run["key"]: run for run in grid.get("runs", [])}
+    known.update({run.key: run.to_dict() for run in runs})
+    write_json(storage / SWEEP_FILE, {"argv": list(argv) if argv is not None else None, "runs": list(known.values())})
+
+
+def _short_error(error: BaseException) -> str:
+    cause = getattr(error, "cause", None)
+    text = str(cause if isinstance(cause, BaseException) else error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def run_sweep(
+    tasks: Sequence[str],
+    seeds: Sequence[str | int],
+    variants: Sequence[str] = ("vsimba",),
+    storage: str | Path = "sweep",
+    n_timesteps: int | None = None,
+    hyperparams: Sequence[str] = (),
+    env_kwargs: Sequence[str] = (),
+    train_options: Sequence[str] = (),
+    address: str | None = None,
+    cpus_per_run: float = 1.0,
+    gpus_per_run: float | None = None,
+    memory_per_run: int | str | None = None,
+    max_failures: int = 3,
+    dry_run: bool = False,
+    status_interval: float = 30.0,
+    argv: Sequence[str] | None = None,
+) -> SweepResult:
+    """Run every (task, seed, variant) of the grid as one ``sb3-vsimba train`` on Ray (``sb3-vsimba sweep``).
+
+    Finished runs are skipped, unfinished ones continue from their newest checkpoint; ``sb3-vsimba plot STORAGE``
+    draws the variants side by side. The paper's protocol: 29 tasks x 5 seeds (paper, section 4).
+
+    :param tasks: env ids, benchmark names of ``PAPER_TASKS`` or ``paper``
+    :param seeds: seeds or inclusive ranges (``["0-4"]``)
+    :param variants: names of :data:`~sb3_vsimba.sweep.grid.VARIANTS`
+    :param storage: folder of the runs and the sweep's state (a shared filesystem on a cluster)
+    :param n_timesteps: ``-n`` of every run (``None``: the YAML's)
+    :param hyperparams: ``--hyperparams key:value`` of every run
+    :param env_kwargs: ``--env-kwargs key:value`` of every run
+    :param train_options: other ``sb3-vsimba train`` options of every run
+    :param address: ``None`` for an embedded local Ray, ``"auto"``, ``HOST:PORT`` or ``ray://HOST:PORT``
+    :param cpus_per_run: CPUs per run, also its torch / OpenMP threads
+    :param gpus_per_run: GPU share per run (0.25: four runs per GPU); ``None``: 1 when the cluster has GPUs, else 0
+    :param memory_per_run: RAM per run (bytes or ``"12G"``); ``None``: the replay estimate plus a margin
+    :param max_failures: retries of a run whose process or worker died, each from its newest checkpoint
+    :param dry_run: print the grid, the commands and the estimates, and start nothing
+    :param status_interval: seconds between two status tables while it runs
+    :param argv: the command line, recorded in ``sweep.json``
+    :return: the runs, those started and their final status
+    """
+    if cpus_per_run <= 0 or (gpus_per_run is not None and gpus_per_run < 0) or max_failures < 0:
+        raise ValueError(
+            f"Need --cpus-per-run > 0, --gpus-per-run >= 0 and --max-failures >= 0, got {cpus_per_run}, "
+            f"{gpus_per_run}, {max_failures}"
+        )
+    if gpus_per_run is not None and gpus_per_run > 1 and gpus_per_run != int(gpus_per_run):
+        raise ValueError(f"--gpus-per-run above 1 must be a whole number (Ray's rule), got {gpus_per_run}")
+    if address is not None:
+        _check_reachable(address)
+    storage = Path(storage).resolve()
+    runs = plan_runs(storage, tasks, seeds, variants, n_timesteps, hyperparams, env_kwargs, train_options)
+    memory = None if memory_per_run is None else parse_bytes(memory_per_run)
+    threads = max(1, math.floor(cpus_per_run))
+    if dry_run:
+        gpus = gpus_per_run if gpus_per_run is not None else float(_local_gpus() > 0)
+        print(describe(runs, cpus_per_run, gpus, memory))
+        return SweepResult(storage, runs)
+    todo = [run for run in runs if not is_done(run.folder)]
+    result = SweepResult(storage, runs)
+    storage.mkdir(parents=True, exist_ok=True)
+    _record_grid(storage, runs, argv)
+    skipped = len(runs) - len(todo)
+    if skipped:
+        print(f"{skipped} of {len(runs)} runs have finished already ({DONE_FILE} in their folders): skipped")
+    if not todo:
+        result.statuses = [run_status(run.to_dict()) for run in runs]
+        print(status_table(result.statuses))
+        return result
+    ray = _ray()
+    connect(address)
+    pending: dict[Any, RunSpec] = {}
+    try:
+        gpus = gpus_per_run if gpus_per_run is not None else float(ray.cluster_resources().get("GPU", 0) > 0)
+        memories = {run.key: memory or run.replay_bytes + PROCESS_MARGIN for run in todo}
+        check_resources(cpus_per_run, gpus, max(memories.values()))
+        remote = ray.remote(train_task)
+        for run in todo:
+            update_state(
+                run.folder,
+                variant=run.variant,
+                env_id=run.env_id,
+                seed=run.seed,
+                train_args=list(run.train_args),
+                state="queued",
+                attempts=0,
+                error=None,
+            )
+            options = dict(num_cpus=cpus_per_run, num_gpus=gpus, memory=memories[run.key], name=run.key)
+            ref = remote.options(**options, max_retries=max_failures, retry_exceptions=True).remote(
+                run.to_dict(), threads, gpus > 0
+            )
+            pending[ref] = run
+            result.started.append(run.key)
+        print(
+            f"Started {len(todo)} runs on Ray ({cpus_per_run:g} CPU, {gpus:g} GPU per run); status every "
+            f"{status_interval:g} s, `sb3-vsimba sweep --status {storage}` from another shell"
+        )
+        _drive(ray, pending, runs, status_interval)
+    except KeyboardInterrupt:
+        result.interrupted = True
+        for ref, run in pending.items():
+            ray.cancel(ref, force=True)
+            if not is_done(run.folder):
+                update_state(run.folder, state="stopped")
+        print("\nStopped: the running runs keep their newest checkpoint; rerun the same command to continue them.")
+    finally:
+        ray.shutdown()
+    result.statuses = [run_status(run.to_dict()) for run in runs]
+    print(status_table(result.statuses))
+    return result
+
+
+def _drive(ray: Any, pending: dict[Any, RunSpec], runs: Sequence[RunSpec], interval: float) -> None:
+    """Wait for the tasks, record failures, and print the status of the unfinished runs every ``interval`` s."""
+    last = time.monotonic()
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=min(interval, 1.0))
+        for ref in ready:
+            run = pending.pop(ref)
+            try:
+                ray.get(ref)
+            except Exception as error:  # any Ray error ends the run (its retries are spent)
+                update_state(run.folder, state="failed", error=_short_error(error))
+        if time.monotonic() - last >= interval and pending:
+            last = time.monotonic()
+            statuses = [run_status(run.to_dict()) for run in runs]
+            print(status_table(statuses, log_lines=0, states=("running", "failed")), flush=True)
+
+
+def _local_gpus() -> int:
+    import torch as th
+
+    return th.cuda.device_count()

@@ -1,0 +1,301 @@
+"""Overlapped env stepping, prefetched batches and replay loading (sb3_vsimba.pipeline, issue 14), against SB3's
+sequential loop and the plain sampler."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+from helpers import RandomImageEnv
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecFrameStack
+
+from sb3_vsimba import VSimbaSAC
+
+TINY_POLICY = dict(critic_hidden_dim=32, critic_num_blocks=1, actor_hidden_dim=16, action_embed_dim=16)
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:overlap_env=True with a DummyVecEnv"),
+    pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short"),
+    pytest.mark.filterwarnings("ignore:Evaluation environment is not wrapped with a ``Monitor``"),
+]
+
+
+def stacked(n_envs: int = 1, subproc: bool = False) -> VecEnv:
+    thunks = [lambda: RandomImageEnv(shape=(3, 24, 24), episode_length=7) for _ in range(n_envs)]
+    venv = SubprocVecEnv(thunks, start_method="fork") if subproc else DummyVecEnv(thunks)
+    return VecFrameStack(venv, 3, "first")
+
+
+def tiny_model(env: VecEnv, **kwargs: Any) -> VSimbaSAC:
+    kwargs = {"buffer_size": 300, "learning_starts": 15, "batch_size": 8, "seed": 0, **kwargs}
+    return VSimbaSAC("CnnPolicy", env, policy_kwargs=TINY_POLICY, **kwargs)
+
+
+def parameters(model: VSimbaSAC) -> dict[str, th.Tensor]:
+    state = {f"policy.{k}": v for k, v in model.policy.state_dict().items()}
+    state["log_ent_coef"] = model.log_ent_coef.detach()
+    return state
+
+
+def assert_same_parameters(a: VSimbaSAC, b: VSimbaSAC) -> None:
+    ours, theirs = parameters(a), parameters(b)
+    assert ours.keys() == theirs.keys()
+    for name in ours:
+        assert th.equal(ours[name], theirs[name]), name
+
+
+def assert_same_batch(a: Any, b: Any) -> None:
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype and th.equal(x, y), name
+
+
+# ----------------------------------------------------------------------------------------------------- prefetch
+
+
+def test_prefetched_batches_are_the_plain_samplers(one_torch_thread: None) -> None:
+    """Several train()-sized calls: bitwise the batches of replay_buffer.sample after the same seed, and the same
+    NumPy RNG state after them (nothing drawn ahead across calls)."""
+    model = tiny_model(stacked(n_envs=2), learning_starts=40, prefetch=True)
+    model.learn(40)  # warm-up only: fills the buffer
+    env = model._sampling_env()
+    for seed, n_batches in [(0, 1), (1, 2), (2, 5)]:
+        np.random.seed(seed)
+        plain = [model.replay_buffer.sample(8, env=env) for _ in range(n_batches)]
+        plain_state = np.random.get_state()[1].copy()
+        np.random.seed(seed)
+        prefetched = list(model.replay_batches(n_batches, 8, env=env))
+        assert len(prefetched) == n_batches
+        for a, b in zip(prefetched, plain, strict=True):
+            assert_same_batch(a, b)
+        np.testing.assert_array_equal(np.random.get_state()[1], plain_state)
+
+
+def test_prefetch_learns_the_same_parameters(one_torch_thread: None) -> None:
+    """A short learn() with 2 gradient steps per train() call (2 envs, gradient_steps=-1): equal parameters."""
+    models = [tiny_model(stacked(n_envs=2), prefetch=prefetch).learn(50) for prefetch in (False, True)]
+    assert models[0]._n_updates == models[1]._n_updates > 10
+    assert_same_parameters(*models)
+
+
+# ---------------------------------------------------------------------------------------------------- overlap
+
+
+class Recorder(BaseCallback):
+    """Per on_step: num_timesteps, the model's update count, and the step's rewards and dones."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps: list[tuple[int, int]] = []
+        self.rewards: list[np.ndarray] = []
+
+    def _on_step(self) -> bool:
+        self.steps.append((self.model.num_timesteps, self.model._n_updates))
+        self.rewards.append(np.array(self.locals["rewards"]))
+        return True
+
+
+class EvalRecorder(BaseCallback):
+    """Called by an EvalCallback after each evaluation: its step and mean reward."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.evaluations: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        assert isinstance(self.parent, EvalCallback)
+        self.evaluations.append((self.model.num_timesteps, self.parent.last_mean_reward))
+        return True
+
+
+class DumpRecorder(KVWriter):
+    """A logger output that keeps, per dump, its step and the logged update count and keys."""
+
+    def __init__(self) -> None:
+        self.dumps: list[tuple[int, Any, list[str]]] = []
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, Any], step: int = 0) -> None:
+        self.dumps.append((step, key_values.get("train/n_updates"), sorted(key_values)))
+
+
+def recorded_run(overlap: bool, learning_rate: float, total: int = 45) -> dict[str, Any]:
+    """A run with a recording callback, an EvalCallback, and records of each action choice and train() call."""
+    model = tiny_model(stacked(), overlap_env=overlap, learning_rate=learning_rate)
+    record: dict[str, list] = {"acts": [], "trains": []}
+    sample_action, train = model._sample_action, model.train
+
+    def recording_sample_action(*args: Any, **kwargs: Any) -> Any:
+        record["acts"].append(model._n_updates)  # updates done when the action is chosen
+        return sample_action(*args, **kwargs)
+
+    def recording_train(*args: Any, **kwargs: Any) -> Any:
+        record["trains"].append((model.num_timesteps, model.replay_buffer.size(), model._current_progress_remaining))
+        return train(*args, **kwargs)
+
+    model._sample_action, model.train = recording_sample_action, recording_train  # type: ignore[method-assign]
+    dumps = DumpRecorder()
+    model.set_logger(Logger(None, [dumps]))
+    recorder = Recorder()
+    evaluations = EvalRecorder()
+    eval_env = stacked()
+    eval_env.seed(1)
+    evaluation = EvalCallback(
+        eval_env, eval_freq=10, n_eval_episodes=1, deterministic=True, verbose=0, callback_after_eval=evaluations
+    )
+    model.learn(total, callback=[recorder, evaluation])
+    buffer = model.replay_buffer
+    slots, envs = np.arange(buffer.size()), np.zeros(buffer.size(), dtype=int)
+    return {
+        "model": model,
+        **record,
+        "steps": recorder.steps,
+        "rewards": np.concatenate(recorder.rewards),
+        "obs": buffer.observations[slots, envs],
+        "next_obs": buffer.next_observations[slots, envs],
+        "stored": (buffer.actions.copy(), buffer.rewards.copy(), buffer.dones.copy(), buffer.timeouts.copy()),
+        "evaluations": evaluations.evaluations,
+        "dumps": dumps.dumps,
+    }
+
+
+def test_overlap_differs_from_the_sequential_loop_only_as_documented(one_torch_thread: None) -> None:
+    """Step by step against SB3's sequential loop. With learning rate 0 the parameters stay fixed (AdamW with lr 0
+    and a Polyak step between equal networks change nothing), while every update still runs and draws from torch's
+    RNG: then the actions, stored transitions, callback calls and evaluations must be identical, and what differs
+    is the documented part: each update runs one transition earlier in the buffer, and the callbacks of that step
+    see its update done."""
+    sequential, overlapped = recorded_run(False, 0.0), recorded_run(True, 0.0)
+    for key in ("obs", "next_obs", "rewards"):
+        np.testing.assert_array_equal(overlapped[key], sequential[key], err_msg=key)
+    for ours, theirs in zip(overlapped["stored"], sequential["stored"], strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+    assert overlapped["evaluations"] == sequential["evaluations"]
+    # Log dumps (episode ends every 4 episodes, evaluations) at the same steps, with the same keys and update counts.
+    assert overlapped["dumps"] == sequential["dumps"] and len(sequential["dumps"]) >= 5
+    assert sum(n_updates is not None for _, n_updates, _ in sequential["dumps"]) >= 2
+    assert [steps for steps, _ in sequential["evaluations"]] == [10, 20, 30, 40]
+    # The same action choices after the same number of updates: the action at t + 1 follows update t.
+    assert overlapped["acts"] == sequential["acts"] and sequential["acts"][-1] == 45 - 15 - 1
+    # The same updates, at the same num_timesteps and learning-rate progress, one transition less in the buffer.
+    assert len(overlapped["trains"]) == len(sequential["trains"]) == 45 - 15
+    for (steps, size, progress), (steps_seq, size_seq, progress_seq) in zip(
+        overlapped["trains"], sequential["trains"], strict=True
+    ):
+        assert (steps, progress) == (steps_seq, progress_seq) and size == size_seq - 1
+    # Callbacks at the same steps; during learning they see the step's update already done.
+    assert [s for s, _ in overlapped["steps"]] == [s for s, _ in sequential["steps"]] == list(range(1, 46))
+    for (steps, updates), (_, updates_seq) in zip(overlapped["steps"], sequential["steps"], strict=True):
+        assert updates == updates_seq + (steps > 15)
+    assert_same_parameters(overlapped["model"], sequential["model"])
+
+
+def test_overlap_is_deterministic_with_worker_processes(one_torch_thread: None) -> None:
+    """Two overlapped runs on SubprocVecEnv workers (the env really steps during the update) give equal parameters,
+    equal to the overlapped run on a DummyVecEnv (where nothing overlaps)."""
+    models = [tiny_model(stacked(2, subproc), overlap_env=True).learn(50) for subproc in (True, True, False)]
+    for model in models:
+        model.env.close()
+    assert models[0]._n_updates == 2 * (25 - 7) and models[0].num_timesteps == 50  # 25 steps of 2 envs, 7 warm-up
+    assert_same_parameters(models[0], models[1])
+    assert_same_parameters(models[0], models[2])
+
+
+def test_overlap_with_learning_from_the_first_step(one_torch_thread: None) -> None:
+    """learning_starts=0: the first update has no stored transition to sample yet and runs after the store; the
+    update count is SB3's."""
+    model = tiny_model(stacked(), overlap_env=True, learning_starts=0, gradient_steps=3)
+    model.learn(10)
+    assert model._n_updates == 10 * 3
+
+
+def test_overlap_refuses_episode_rollouts_and_warns_without_workers() -> None:
+    model = tiny_model(stacked(), overlap_env=True, train_freq=(1, "episode"))
+    with pytest.raises(ValueError, match="train_freq counted in steps"):
+        model.learn(5)
+    model = tiny_model(stacked(), overlap_env=True)
+    with pytest.warns(UserWarning, match="DummyVecEnv: its envs step inside step_wait"):
+        model.learn(2)
+
+
+def test_overlap_and_prefetch_are_saved(tmp_path: Any) -> None:
+    model = tiny_model(stacked(2), overlap_env=True, prefetch=True)
+    model.learn(20)  # creates the prefetch thread pool, which is not saved
+    model.save(tmp_path / "model")
+    loaded = VSimbaSAC.load(tmp_path / "model", env=stacked(2))
+    assert loaded.overlap_env and loaded.prefetch
+    loaded.learn(4, reset_num_timesteps=False)
+
+
+# --------------------------------------------------------------------------------------------- replay loading
+
+
+def test_load_replay_buffer_releases_the_old_buffer_first(tmp_path: Any) -> None:
+    """The current buffer is dropped before the pickle is read (never two frame stores), but only once the file
+    opened: a wrong path keeps it."""
+    model = tiny_model(stacked())
+    model.learn(20)
+    model.save_replay_buffer(tmp_path / "buffer")
+    old = model.replay_buffer
+    with pytest.raises(FileNotFoundError):
+        model.load_replay_buffer(tmp_path / "missing")
+    assert model.replay_buffer is old
+
+    import sb3_vsimba.pipeline as pipeline
+
+    held_while_reading = []
+    original = pipeline.OffPolicyAlgorithm.load_replay_buffer
+
+    def spying_load(self: VSimbaSAC, *args: Any, **kwargs: Any) -> None:
+        held_while_reading.append(self.replay_buffer)
+        original(self, *args, **kwargs)
+
+    pipeline.OffPolicyAlgorithm.load_replay_buffer = spying_load  # type: ignore[method-assign]
+    try:
+        model.load_replay_buffer(tmp_path / "buffer")
+    finally:
+        pipeline.OffPolicyAlgorithm.load_replay_buffer = original  # type: ignore[method-assign]
+    assert held_while_reading == [None]
+    np.testing.assert_array_equal(model.replay_buffer.frames, old.frames)
+
+
+@pytest.mark.parametrize("n_envs, episode_end_wait", [(1, 1000), (2, 0)], ids=["episode-ends", "cut-episodes"])
+def test_kill_and_resume_stays_exact_with_overlap(
+    tmp_path: Any, monkeypatch: pytest.MonkeyPatch, n_envs: int, episode_end_wait: int
+) -> None:
+    """test_checkpoints' resume test (crash mid-rollout, resume from the last checkpoint, compare everything with
+    the uninterrupted run bitwise) with overlap_env=True; the resumed model gets it back from its checkpoint."""
+    import test_checkpoints as checkpoint_tests
+
+    make_model = checkpoint_tests.make_model
+
+    def overlapped_model(env: VecEnv) -> VSimbaSAC:
+        model = make_model(env)
+        model.overlap_env = True
+        return model
+
+    monkeypatch.setattr(checkpoint_tests, "make_model", overlapped_model)
+    learn = VSimbaSAC.learn
+    overlapped_learns = []
+
+    def checked_learn(self: VSimbaSAC, *args: Any, **kwargs: Any) -> VSimbaSAC:
+        overlapped_learns.append(self.overlap_env)
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(VSimbaSAC, "learn", checked_learn)
+    checkpoint_tests.test_resumed_run_is_bitwise_the_uninterrupted_run(tmp_path, n_envs, episode_end_wait)
+    assert overlapped_learns == [True, True, True]
+
+
+def test_train_cli_flag_turns_overlap_on(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Any, one_torch_thread: None
+) -> None:
+    import test_cli
+
+    argv = ["--env", test_cli.ENV_ID, "-f", str(tmp_path), "--eval-freq", "-1", "-n", "10", "--overlap-env"]
+    _, model = test_cli.build(monkeypatch, [*argv, "--hyperparams", "buffer_size:100"])
+    assert model.overlap_env and not model.prefetch
+    model.env.close()

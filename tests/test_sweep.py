@@ -1,0 +1,393 @@
+"""`sb3-vsimba sweep` with real Ray (a local Ray started by the sweep, nothing mocked) on tiny DMC runs.
+
+Runs use action repeat 8 (episodes of 125 agent steps), 32x32 frames, batch 8 and a 200-transition buffer, so a
+run is mostly the start of its process. The grid, SIGKILL and overhead tests are `slow`; one end-to-end sweep
+(two variants, then a second invocation that starts no run) stays in the default suite.
+"""
+
+import json
+import math
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from rl_zoo3.utils import StoreDict
+
+from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.baselines import DrQv2Policy
+from sb3_vsimba.buffers import estimate_memory
+from sb3_vsimba.cli import plot
+from sb3_vsimba.envs import PAPER_TASKS
+from sb3_vsimba.sweep import VARIANTS, RunSpec, plan_runs, run_sweep, sweep_status
+from sb3_vsimba.sweep.cli import sweep
+from sb3_vsimba.sweep.grid import PROCESS_MARGIN, parse_bytes, parse_seeds, parse_tasks
+from sb3_vsimba.sweep.state import DONE_FILE, LOG_FILE, RUN_FILE, read_json
+from sb3_vsimba.train import VSimbaExperimentManager, train
+from sb3_vsimba.vec_env import VecReturnScaling
+
+TASKS = ["dmc-cartpole-balance", "dmc-cup-catch"]
+#: Train options of every test run: tiny and fast.
+TINY = [
+    "--env-kwargs",
+    "action_repeat:8",
+    "image_size:32",
+    "shadows:False",
+    "--hyperparams",
+    "buffer_size:200",
+    "learning_starts:100",
+    "batch_size:8",
+]
+EVAL = ["--eval-freq", "80", "--eval-episodes", "1"]
+
+
+@pytest.fixture
+def ray_tmpdir(tmp_path_factory, monkeypatch):
+    """Ray's session files under pytest's temporary folder (a short path: Ray's socket paths are limited)."""
+    path = tmp_path_factory.mktemp("r")
+    monkeypatch.setenv("RAY_TMPDIR", str(path))
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    return path
+
+
+def sweep_args(storage: Path, *extra: str, tasks=TASKS[:1], seeds=("0",), variants=("vsimba", "no-ln")) -> list[str]:
+    return [
+        "--tasks",
+        *tasks,
+        "--seeds",
+        *seeds,
+        "--variants",
+        *variants,
+        "--storage",
+        str(storage),
+        "-n",
+        "160",
+        *TINY,
+        *EVAL,
+        "--status-interval",
+        "5",
+        *extra,
+    ]
+
+
+# Grid, commands and estimates: no Ray.
+
+
+def test_tasks_seeds_and_variants():
+    assert parse_tasks(["dmc-medium"]) == list(PAPER_TASKS["dmc-medium"])
+    paper = parse_tasks(["paper"])
+    assert len(paper) == 29 and set(paper) == {env_id for ids in PAPER_TASKS.values() for env_id in ids}
+    # Short ids, full ids and benchmarks mix; duplicates are dropped.
+    assert parse_tasks(["dmc-cheetah-run", "vsimba/dmc-cheetah-run-v0", "adroit"]) == [
+        "vsimba/dmc-cheetah-run-v0",
+        *PAPER_TASKS["adroit"],
+    ]
+    assert parse_seeds(["0-4"]) == [0, 1, 2, 3, 4]
+    assert parse_seeds(["0", "1", "2"]) == [0, 1, 2]
+    assert parse_seeds(["3", "1-2", "2"]) == [3, 1, 2]
+    assert parse_bytes("12G") == 12 * 2**30 and parse_bytes("500MiB") == 500 * 2**20 and parse_bytes(1024) == 1024
+    assert set(VARIANTS) >= {
+        "vsimba",
+        "sac",
+        "drqv2",
+        "impala",
+        "no-ln",
+        "no-input-norm",
+        "ln-no-affine",
+        "no-residual",
+        "no-wd",
+        "mse-critic",
+        "no-reward-scaling",
+    }
+
+
+def test_plan_runs_commands_and_estimates(tmp_path):
+    runs = plan_runs(
+        tmp_path,
+        ["dmc-cheetah-run", "metaworld-assembly"],
+        ["0-1"],
+        ["vsimba", "sac", "no-ln"],
+        hyperparams=["policy_kwargs:dict(n_critics=2)"],
+        train_options=["--eval-freq", "10000"],
+    )
+    assert len(runs) == 2 * 2 * 3
+    assert len({run.folder for run in runs}) == len(runs)
+    # Each command is `train`'s own command line: rl-zoo's parser reads the variant's and the user's values back.
+    no_ln = next(run for run in runs if run.variant == "no-ln" and run.seed == 1)
+    args = shlex.split(shlex.join(no_ln.command(threads=2)))
+    assert args[:2] == ["sb3-vsimba", "train"]
+    index = args.index("--hyperparams")
+    parsed = StoreDict(["--hyperparams"], "hyperparams", nargs="+")
+    namespace = type("Namespace", (), {})()
+    parsed(None, namespace, args[index + 1 : args.index("--eval-freq")])
+    assert namespace.hyperparams == {"policy_kwargs": {"use_layer_norm": False, "n_critics": 2}}
+    assert args[args.index("--seed") + 1] == "1" and args[args.index("--num-threads") + 1] == "2"
+    assert args[args.index("--algo") + 1] == "vsimba_sac"
+    assert next(run for run in runs if run.variant == "sac").algo == "sac"
+    # 500k agent steps of 84x84 RGB, frame stack 3: the buffer's own estimate, written out.
+    frames = (500_000 + 3 + math.ceil(500_000 / 100) + 3) * 3 * 84 * 84
+    assert no_ln.replay_bytes == sum(estimate_memory(500_000, (3, 84, 84), 38)) and no_ln.replay_bytes > frames
+    assert no_ln.replay_bytes - frames < 500_000 * 200
+    # Checkpoints are on for 500k-step runs: two kept, each with the replay buffer.
+    assert 2 * no_ln.replay_bytes < no_ln.disk_bytes < 2 * no_ln.replay_bytes + 10 * 10**9
+
+
+def test_dry_run_prints_every_run_and_starts_nothing(tmp_path, capsys):
+    storage = tmp_path / "sweep"
+    result = sweep(sweep_args(storage, "--dry-run", "--gpus-per-run", "0.25", tasks=TASKS, seeds=("0-1",)))
+    out = capsys.readouterr().out
+    assert out.startswith("8 runs: 2 tasks x 2 seeds x 2 variants")
+    commands = [line.strip() for line in out.splitlines() if line.strip().startswith("sb3-vsimba train")]
+    assert commands == [shlex.join(run.command(1)) for run in result.runs]
+    assert "0.25 GPU" in out and "Total: 8 runs" in out and "2 GPUs" in out
+    ram = (result.runs[0].replay_bytes + PROCESS_MARGIN) / 2**30
+    assert f"RAM {ram:.1f} GiB" in out
+    assert not storage.exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--tasks", "dmc-cheetah-rnu"],
+            r"Unknown task or benchmark 'dmc-cheetah-rnu'\. Did you mean: dmc-cheetah-run",
+        ),
+        (["--tasks", "dmc-meduim"], r"Unknown task or benchmark 'dmc-meduim'\. Did you mean: dmc-medium"),
+        (["--tasks", "dmc-cheetah-run", "--variants", "no-lnn"], r"Unknown variant 'no-lnn'\. Did you mean: no-ln"),
+        (["--tasks", "dmc-cheetah-run", "--seeds", "4-0"], "the first seed must not exceed the last"),
+        (["--tasks", "dmc-cheetah-run", "-f", "logs"], "-f cannot be passed to a sweep's runs"),
+        (["--tasks", "dmc-cheetah-run", "--hyperparams", "policy:DrQv2"], "Quote strings inside the value"),
+        (["--tasks", "dmc-cheetah-run", "--address", "127.0.0.1:1"], "No Ray cluster answers at --address 127.0.0.1:1"),
+        (
+            ["--tasks", "dmc-cheetah-run", "--address", "ray://127.0.0.1:1"],
+            "No Ray cluster answers at --address ray://",
+        ),
+    ],
+)
+def test_bad_inputs_fail_before_any_run(tmp_path, argv, message):
+    storage = tmp_path / "sweep"
+    with pytest.raises((ValueError, ConnectionError), match=message):
+        sweep([*argv, "--storage", str(storage)])
+    assert not list(storage.rglob(LOG_FILE))
+
+
+def test_memory_larger_than_any_node_fails_before_any_run(tmp_path, ray_tmpdir):
+    storage = tmp_path / "sweep"
+    with pytest.raises(ValueError, match=r"more than any node of the Ray cluster has .*--memory-per-run"):
+        sweep(sweep_args(storage, "--memory-per-run", "64T"))
+    assert not list(storage.rglob(LOG_FILE))
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_variants_reach_the_model(tmp_path, monkeypatch):
+    """Each variant's train command builds the model it names (rl-zoo builds it; training is skipped)."""
+    built = {}
+    monkeypatch.setattr(VSimbaExperimentManager, "learn", lambda self, model: built.update(model=model))
+    monkeypatch.setattr(VSimbaExperimentManager, "save_trained_model", lambda self, model: None)
+    runs = plan_runs(
+        tmp_path, TASKS[:1], ["0"], ["vsimba", "drqv2", "no-wd", "no-reward-scaling"], 160, TINY[5:], TINY[1:4]
+    )
+    models = {}
+    for run in runs:
+        train([*run.train_args, "--eval-freq", "-1"])
+        models[run.variant] = built.pop("model")
+    assert isinstance(models["drqv2"].policy, DrQv2Policy)
+    assert models["no-wd"].critic.optimizer.defaults["weight_decay"] == 0.0
+    assert models["vsimba"].critic.optimizer.defaults["weight_decay"] == pytest.approx(1e-2)
+    assert isinstance(models["vsimba"].get_vec_normalize_env(), VecReturnScaling)
+    assert models["no-reward-scaling"].get_vec_normalize_env() is None
+
+
+# With Ray.
+
+
+def test_failed_run_shows_its_error_and_last_log_lines(tmp_path, ray_tmpdir, capsys):
+    storage = tmp_path / "sweep"
+    # rl-zoo evaluates the value; the policy rejects the keyword when the run builds its model.
+    argv = sweep_args(storage, "--max-failures", "0", variants=("vsimba",))
+    argv[argv.index("--hyperparams") + 1 : argv.index("--hyperparams") + 1] = ["policy_kwargs:dict(bogus_kwarg=1)"]
+    with pytest.raises(SystemExit, match="1"):
+        sweep(argv)
+    capsys.readouterr()
+    sweep(["--status", str(storage)])
+    out = capsys.readouterr().out
+    assert "1 runs: 0 queued, 0 running, 0 done, 1 failed" in out
+    assert "FAILED vsimba/vsimba-dmc-cartpole-balance-v0/seed_0" in out and "train exited with code 1" in out
+    assert "bogus_kwarg" in out.split("FAILED")[1]  # the traceback's last lines
+
+
+def test_sweep_end_to_end_and_rerun_starts_nothing(tmp_path, ray_tmpdir, capsys):
+    storage = tmp_path / "sweep"
+    result = run_sweep(
+        TASKS[:1],
+        ["0"],
+        ["vsimba", "no-ln"],
+        storage,
+        n_timesteps=160,
+        hyperparams=TINY[5:],
+        env_kwargs=TINY[1:4],
+        train_options=EVAL,
+        status_interval=5,
+    )
+    assert sorted(result.started) == sorted(run.key for run in result.runs) and len(result.runs) == 2
+    assert [status.state for status in result.statuses] == ["done", "done"]
+    for run in result.runs:
+        # The layout of `sb3-vsimba train -f FOLDER`, one thread per run.
+        model = VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip")
+        assert model.num_timesteps == 160
+        with np.load(run.run_dir / "evaluations.npz") as data:
+            np.testing.assert_array_equal(data["env_steps"], [80 * 8, 160 * 8])
+        assert shlex.join(run.command(1)[2:]) in (run.folder / LOG_FILE).read_text()
+        assert (run.folder / DONE_FILE).is_file() and any((run.folder / "tb").iterdir())
+    no_ln = VSimbaSAC.load(result.runs[1].run_dir / "vsimba-dmc-cartpole-balance-v0.zip")
+    assert no_ln.policy_kwargs["use_layer_norm"] is False
+
+    written = plot([str(storage), "--out", str(tmp_path / "figures"), "--reps", "50", "--no-progress"])
+    assert {path.name for path in written} == {"tasks_other.png", "scores.md", "curves.csv"}
+    assert "| Task | (a) no LayerNorm | V-Simba |" in (tmp_path / "figures" / "scores.md").read_text()
+
+    # The same command again: every run has finished, nothing starts (not even Ray).
+    capsys.readouterr()
+    again = run_sweep(
+        TASKS[:1],
+        ["0"],
+        ["vsimba", "no-ln"],
+        storage,
+        n_timesteps=160,
+        hyperparams=TINY[5:],
+        env_kwargs=TINY[1:4],
+        train_options=EVAL,
+    )
+    assert again.started == [] and "2 of 2 runs have finished already" in capsys.readouterr().out
+    assert [status.state for status in sweep_status(storage)] == ["done", "done"]
+    # Another configuration in the same storage is refused instead of mixing results.
+    with pytest.raises(ValueError, match="made with other train arguments"):
+        run_sweep(TASKS[:1], ["0"], ["vsimba"], storage, n_timesteps=100, hyperparams=TINY[5:], env_kwargs=TINY[1:4])
+
+
+@pytest.mark.slow
+def test_grid_of_two_tasks_two_seeds_two_variants(tmp_path, ray_tmpdir, capsys):
+    storage = tmp_path / "sweep"
+    start = time.monotonic()
+    result = sweep(sweep_args(storage, tasks=TASKS, seeds=("0-1",)))
+    print(f"8 runs in {time.monotonic() - start:.0f} s", file=sys.stderr)
+    assert len(result.started) == 8 and {status.state for status in result.statuses} == {"done"}
+    written = plot([str(storage), "--out", str(tmp_path / "figures"), "--reps", "50", "--no-progress"])
+    scores = (tmp_path / "figures" / "scores.md").read_text()
+    assert "| Task | (a) no LayerNorm | V-Simba |" in scores
+    assert "| cartpole-balance |" in scores and "| cup-catch |" in scores and "(2) |" in scores
+    assert len(written) == 3
+    sweep(["--status", str(storage)])
+    assert "8 runs: 0 queued, 0 running, 8 done, 0 failed" in capsys.readouterr().out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A killed child stays a zombie until its parent reaps it.
+    try:
+        with open(f"/proc/{pid}/stat") as file:
+            return file.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _checkpoint_written(run, steps: int) -> bool:
+    return (run.run_dir / "checkpoints" / f"checkpoint_{steps}_steps" / "manifest.json").is_file()
+
+
+def _wait(condition, process: subprocess.Popen, timeout: float = 600) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert process.poll() is None, process.stdout.read()
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+def _tiny_sweep(storage: Path, *extra: str) -> tuple[list[str], RunSpec]:
+    """A one-run sweep of 300 agent steps with checkpoints at the episode ends after 100 and 200 (125, 250)."""
+    argv = sweep_args(storage, "--checkpoint-freq", "100", *extra, variants=("vsimba",))
+    argv[argv.index("-n") + 1] = "300"
+    train_options = [*EVAL, "--checkpoint-freq", "100"]
+    (run,) = plan_runs(storage.resolve(), TASKS[:1], ["0"], ["vsimba"], 300, TINY[5:], TINY[1:4], train_options)
+    return [sys.executable, "-m", "sb3_vsimba.cli", "sweep", *argv], run
+
+
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@pytest.mark.slow
+def test_sigkilled_worker_and_run_are_retried_from_their_checkpoint(tmp_path, ray_tmpdir):
+    """SIGKILL of the Ray worker of a run, then of the retried train process: Ray retries each time, each retry
+    resumes from the newest checkpoint, and the final parameters equal those of the same `sb3-vsimba train` run
+    uninterrupted."""
+    command, run = _tiny_sweep(tmp_path / "sweep", "--max-failures", "2")
+    env = {**os.environ, **ONE_THREAD}
+    sweep_process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    reference_args = ["-f", str(tmp_path / "reference"), "-tb", str(tmp_path / "reference_tb")]
+    reference = subprocess.Popen(
+        [sys.executable, "-m", "sb3_vsimba.cli", *run.command(1)[1:], *reference_args],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.STDOUT,
+    )
+    _wait(lambda: _checkpoint_written(run, 125), sweep_process)
+    first = read_json(run.folder / RUN_FILE)
+    os.kill(first["worker_pid"], signal.SIGKILL)
+    _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=30)  # the train process died with its worker
+    _wait(lambda: read_json(run.folder / RUN_FILE)["attempts"] == 2 and _checkpoint_written(run, 250), sweep_process)
+    second = read_json(run.folder / RUN_FILE)
+    assert second["start_steps"] == 125 and second["worker_pid"] != first["worker_pid"]
+    os.kill(second["pid"], signal.SIGKILL)
+    output, _ = sweep_process.communicate(timeout=600)
+    assert sweep_process.returncode == 0, output
+    assert reference.wait(timeout=600) == 0
+
+    state = read_json(run.folder / RUN_FILE)
+    assert state["attempts"] == 3 and state["start_steps"] == 250 and state["state"] == "done"
+    attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
+    assert len(attempts) == 3 and "--resume" not in attempts[0]
+    assert all(f"--resume {run.run_dir}" in attempt for attempt in attempts[1:])
+    name = "vsimba-dmc-cartpole-balance-v0.zip"
+    resumed = VSimbaSAC.load(run.run_dir / name)
+    uninterrupted = VSimbaSAC.load(tmp_path / "reference" / "vsimba_sac" / "vsimba-dmc-cartpole-balance-v0_1" / name)
+    assert resumed.num_timesteps == uninterrupted.num_timesteps == 300
+    assert resumed._n_updates == uninterrupted._n_updates
+    for (key, value), (other_key, other) in zip(
+        resumed.policy.state_dict().items(), uninterrupted.policy.state_dict().items(), strict=True
+    ):
+        assert key == other_key
+        th.testing.assert_close(value, other, rtol=0, atol=0, msg=key)
+    th.testing.assert_close(resumed.log_ent_coef, uninterrupted.log_ent_coef, rtol=0, atol=0)
+    assert json.loads((run.folder / DONE_FILE).read_text())["attempts"] == 3
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys):
+    storage = tmp_path / "sweep"
+    command, run = _tiny_sweep(storage)
+    env = {**os.environ, **ONE_THREAD}
+    sweep_process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    _wait(lambda: _checkpoint_written(run, 125), sweep_process)
+    pid = read_json(run.folder / RUN_FILE)["pid"]
+    sweep_process.send_signal(signal.SIGINT)
+    output, _ = sweep_process.communicate(timeout=120)
+    assert sweep_process.returncode == 1, output
+    assert "Stopped: the running runs keep their newest checkpoint" in output
+    assert "1 runs: 0 queued, 0 running, 0 done, 0 failed, 1 stopped" in output
+    _wait(lambda: not _alive(pid), sweep_process, timeout=30)
+    assert not (run.folder / DONE_FILE).exists() and _checkpoint_written(run, 125)
+
+    sweep(command[4:])  # the same command again resumes the run
+    attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
+    assert len(attempts) == 2 and f"--resume {run.run_dir}" in attempts[1]
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
+    assert "1 runs: 0 queued, 0 running, 1 done, 0 failed" in capsys.readouterr().out

@@ -40,6 +40,9 @@ class VSimbaEvalCallback(EvalCallback):
     - Success rate (Adroit, Meta-World): an episode counts as a success if ``info["is_success"]`` or
       ``info["success"]`` was true at *any* step. SB3's ``EvalCallback`` reads ``is_success`` at the last step
       only, which misses a success that was reached and then lost.
+    - Sustained success (Adroit, ``info["is_sustained_success"]`` at the episode's end): the DrM / VRL3
+      criterion, saved beside it as ``sustained_successes`` in ``evaluations.npz`` and
+      ``sustained_success_rate`` in ``evaluations.csv``.
     - The paper's x-axis, environment steps = agent steps x action repeat: logged as ``eval/env_steps``, saved as
       ``env_steps`` in ``evaluations.npz`` beside SB3's ``timesteps``, and written with every evaluation's mean
       and standard deviation of the return, mean episode length and success rate to ``evaluations.csv``.
@@ -66,7 +69,16 @@ class VSimbaEvalCallback(EvalCallback):
     """
 
     #: Columns of ``evaluations.csv``.
-    CSV_FIELDS = ("timesteps", "env_steps", "mean_return", "std_return", "mean_ep_length", "success_rate", "episodes")
+    CSV_FIELDS = (
+        "timesteps",
+        "env_steps",
+        "mean_return",
+        "std_return",
+        "mean_ep_length",
+        "success_rate",
+        "episodes",
+        "sustained_success_rate",
+    )
 
     def __init__(
         self,
@@ -108,6 +120,8 @@ class VSimbaEvalCallback(EvalCallback):
         self.csv_path = None if log_path is None else os.path.join(log_path, "evaluations.csv")
         self.evaluations_env_steps: list[int] = []
         self.evaluations_success_rate: list[float] = []
+        self.evaluations_sustained_successes: list[list[bool]] = []
+        self._sustained_buffer: list[bool] = []
         self._episode_succeeded = np.zeros(self.eval_env.num_envs, dtype=bool)
 
     @property
@@ -142,6 +156,8 @@ class VSimbaEvalCallback(EvalCallback):
         if locals_["done"]:
             if success is not None:
                 self._is_success_buffer.append(bool(self._episode_succeeded[env_index]))
+            if "is_sustained_success" in info:
+                self._sustained_buffer.append(bool(info["is_sustained_success"]))
             self._episode_succeeded[env_index] = False
 
     def _on_step(self) -> bool:
@@ -149,6 +165,7 @@ class VSimbaEvalCallback(EvalCallback):
         if evaluating:
             # evaluate_policy resets the envs: episodes left open by an earlier evaluation start over.
             self._episode_succeeded[:] = False
+            self._sustained_buffer = []
             # Recorded before SB3's EvalCallback dumps the logger with its own evaluation keys.
             self.logger.record("eval/env_steps", self.env_steps)
         continue_training = super()._on_step()
@@ -157,6 +174,8 @@ class VSimbaEvalCallback(EvalCallback):
             self.evaluations_success_rate.append(
                 float(np.mean(self._is_success_buffer)) if self._is_success_buffer else float("nan")
             )
+            if self._sustained_buffer:
+                self.evaluations_sustained_successes.append(list(self._sustained_buffer))
             self._write_logs()
         return continue_training
 
@@ -164,6 +183,11 @@ class VSimbaEvalCallback(EvalCallback):
         """Rewrite ``evaluations.npz`` (SB3's arrays plus ``env_steps``) and ``evaluations.csv``."""
         assert self.log_path is not None and self.csv_path is not None
         successes = {"successes": self.evaluations_successes} if self.evaluations_successes else {}
+        sustained = self.evaluations_sustained_successes
+        if sustained and len(sustained) == len(self.evaluations_timesteps):
+            successes["sustained_successes"] = sustained
+        sustained_rates = [f"{np.mean(row):.6g}" for row in sustained] if sustained else []
+        sustained_rates += [""] * (len(self.evaluations_timesteps) - len(sustained_rates))
         # SB3 has just written the same file without the env-step axis.
         np.savez(
             self.log_path,
@@ -176,12 +200,13 @@ class VSimbaEvalCallback(EvalCallback):
         with open(self.csv_path, "w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(self.CSV_FIELDS)
-            for timesteps, env_steps, returns, lengths, success_rate in zip(
+            for timesteps, env_steps, returns, lengths, success_rate, sustained_rate in zip(
                 self.evaluations_timesteps,
                 self.evaluations_env_steps,
                 self.evaluations_results,
                 self.evaluations_length,
                 self.evaluations_success_rate,
+                sustained_rates,
                 strict=True,
             ):
                 success = "" if np.isnan(success_rate) else f"{success_rate:.6g}"
@@ -194,6 +219,7 @@ class VSimbaEvalCallback(EvalCallback):
                         f"{np.mean(lengths):.6g}",
                         success,
                         len(returns),
+                        sustained_rate,
                     ]
                 )
 

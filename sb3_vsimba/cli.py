@@ -29,7 +29,7 @@ from sb3_vsimba.checkpoints import InsufficientDiskSpaceError
 from sb3_vsimba.env_util import make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, RenderingUnavailableError, suite_info
 from sb3_vsimba.errors import InputNotFoundError, InvalidValueError, UsageError
-from sb3_vsimba.plots import plot_log_dir, read_run_args
+from sb3_vsimba.plots import SUCCESS_CRITERIA, plot_log_dir, read_run_args
 from sb3_vsimba.sweep.cli import sweep
 from sb3_vsimba.train import ALGO, EVAL_SEED_OFFSET, register, train
 
@@ -187,6 +187,12 @@ def _plot_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per confidence interval")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--success",
+        choices=sorted(SUCCESS_CRITERIA),
+        default="any",
+        help="success criterion: " + "; ".join(f"{key}: {text}" for key, text in SUCCESS_CRITERIA.items()),
+    )
     return parser
 
 
@@ -197,7 +203,9 @@ def plot(argv: Sequence[str] | None = None) -> list[Path]:
     :return: the files written
     """
     args = _plot_parser().parse_args(argv)
-    written = plot_log_dir(args.log_dir, args.out, reps=args.reps, seed=args.seed, progress=not args.no_progress)
+    written = plot_log_dir(
+        args.log_dir, args.out, reps=args.reps, seed=args.seed, progress=not args.no_progress, success=args.success
+    )
     for path in written:
         print(path)
     return written

@@ -45,19 +45,24 @@ def main(argv: list[str] | None = None) -> None:
         tensorboard_log=str(Path(args.out) / "tb"),
         verbose=1,
     )
+    eval_env, _ = make_vsimba_env(args.env, seed=args.seed + 1000, reward_scaling=False)
+
+    def evaluate(when: str) -> None:
+        eval_env.seed(args.seed + 1000)  # the same initial states before and after training
+        returns, lengths = evaluate_policy(
+            model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True, return_episode_rewards=True
+        )
+        print(
+            f"evaluation {when} over {args.eval_episodes} episodes of {np.mean(lengths):.0f} agent steps: "
+            f"return {np.mean(returns):.1f} +/- {np.std(returns):.1f}"
+        )
+
+    evaluate("before training")
     start = time.time()
     model.learn(args.steps, progress_bar=True)
     elapsed = time.time() - start
     print(f"trained {args.steps} agent steps in {elapsed:.0f} s ({args.steps / elapsed:.1f} steps/s)")
-
-    eval_env, _ = make_vsimba_env(args.env, seed=args.seed + 1000, reward_scaling=False)
-    returns, lengths = evaluate_policy(
-        model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True, return_episode_rewards=True
-    )
-    print(
-        f"evaluation over {args.eval_episodes} episodes of {np.mean(lengths):.0f} agent steps: "
-        f"return {np.mean(returns):.1f} +/- {np.std(returns):.1f}"
-    )
+    evaluate("after training")
     path = Path(args.out) / "vsimba_sac"
     model.save(path)
     print(f"saved {path}.zip; reload with VSimbaSAC.load({str(path)!r})")

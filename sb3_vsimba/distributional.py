@@ -1,5 +1,5 @@
 """The categorical (C51-style) critic's support, projection and loss (paper, section 4.3 "Predictor" and
-Table 3 "Output"; docs/recipe.md, Losses). Pure functions of tensors, independent of any network."""
+Table 2 "Output"; docs/recipe.md, Losses). Pure functions of tensors, independent of any network."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from torch.nn import functional as F
 def make_support(
     n_atoms: int = 101, v_min: float = -5.0, v_max: float = 5.0, device: th.device | str = "cpu"
 ) -> th.Tensor:
-    """The fixed return support ``linspace(v_min, v_max, n_atoms)`` (101 atoms on [-5, 5], paper Table 3).
+    """The fixed return support ``linspace(v_min, v_max, n_atoms)`` (101 atoms on [-5, 5], paper Table 2).
 
     :param n_atoms: number of atoms (at least 2)
     :param v_min: lower bound

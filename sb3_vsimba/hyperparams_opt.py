@@ -4,7 +4,7 @@ rl-zoo3 looks a sampler up in ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[algo
 hyperparameters of a stored trial (``--storage ... --study-name ... --trial-id N``), a converter in
 ``HYPERPARAMS_CONVERTER[algo]``; :func:`sb3_vsimba.train.register` puts these two there.
 
-The space is centred on the paper's values (Table 3; docs/recipe.md, Optimiser and Replay and update schedule) and
+The space is centred on the paper's values (Table 2; docs/recipe.md, Optimiser and Replay and update schedule) and
 keeps what the paper fixes by design: the architecture's shape (encoder, LayerNorms, categorical critic with 101
 atoms on [-5, 5]), the discount heuristic, reward scaling, frame stack, action repeat and an update-to-data ratio of
 1. It tunes the optimiser (learning rate, weight decay), the batch size, the target momentum, the TD horizon, the
@@ -17,7 +17,7 @@ from typing import Any
 
 import optuna
 
-#: The paper's values of the tuned hyperparameters (Table 3), as sampled parameters.
+#: The paper's values of the tuned hyperparameters (Table 2), as sampled parameters.
 PAPER_PARAMS: dict[str, Any] = {
     "learning_rate": 1e-4,
     "weight_decay": 1e-2,

@@ -61,6 +61,13 @@ ALGO_LABELS: dict[str, str] = {
     "mse-critic": "(f) MSE critic",
     "no-reward-scaling": "(g) no reward scaling",
 }
+#: Success criteria of ``sb3-vsimba plot --success``: the paper's (success at any step of the episode), and the
+#: sustained one of the DrM / VRL3 Adroit evaluation code (``VSimbaEvalCallback`` records both on Adroit).
+SUCCESS_CRITERIA: dict[str, str] = {
+    "any": "an episode succeeds if the goal was reached at any step",
+    "sustained": "an episode succeeds if the goal held on more than 25 env steps (20 for pen), DrM's and VRL3's "
+    "criterion",
+}
 #: The state file a sweep writes into each run's ``-f`` folder (``sb3_vsimba.sweep.state.RUN_FILE``).
 SWEEP_RUN_FILE = "sweep_run.json"
 
@@ -79,6 +86,7 @@ class Run:
     :param scores: score of each evaluation: mean success rate when the run reports success, else mean return
     :param metric: ``"success rate"`` or ``"return"``
     :param x_is_env_steps: whether ``steps`` are environment steps (``env_steps`` was logged)
+    :param sustained: whether ``scores`` are the sustained success rate (:data:`SUCCESS_CRITERIA`)
     """
 
     algo: str
@@ -89,6 +97,7 @@ class Run:
     scores: np.ndarray
     metric: str
     x_is_env_steps: bool
+    sustained: bool = False
 
 
 @dataclass(frozen=True)
@@ -159,12 +168,17 @@ def benchmark_of(env_id: str) -> str:
     return _BENCHMARK_OF.get(env_id, OTHER)
 
 
-def read_run(npz_path: Path) -> Run | None:
+def read_run(npz_path: Path, success: str = "any") -> Run | None:
     """Read one run from its ``evaluations.npz`` and rl-zoo's ``args.yml`` beside it.
 
     :param npz_path: path of an ``evaluations.npz``
+    :param success: ``"any"`` or ``"sustained"`` (:data:`SUCCESS_CRITERIA`; runs without the sustained record
+        keep success at any step)
     :return: the run, ``None`` when it has no evaluation yet
     """
+    if success not in SUCCESS_CRITERIA:
+        raise ValueError(f"success must be one of {', '.join(SUCCESS_CRITERIA)}, got {success!r}")
+    sustained = False
     run_dir = npz_path.parent
     with np.load(npz_path) as data:
         if len(data["timesteps"]) == 0:
@@ -175,7 +189,10 @@ def read_run(npz_path: Path) -> Run | None:
         else:
             warnings.warn(f"{npz_path} has no env_steps (not written by VSimbaEvalCallback): plotting agent steps")
             steps = np.asarray(data["timesteps"], dtype=np.float64)
-        if "successes" in data and len(data["successes"]) == len(steps):
+        if success == "sustained" and "sustained_successes" in data and len(data["sustained_successes"]) == len(steps):
+            scores, metric = np.asarray(data["sustained_successes"], dtype=np.float64).mean(axis=1), "success rate"
+            sustained = True
+        elif "successes" in data and len(data["successes"]) == len(steps):
             scores, metric = np.asarray(data["successes"], dtype=np.float64).mean(axis=1), "success rate"
         else:
             scores, metric = np.asarray(data["results"], dtype=np.float64).mean(axis=1), "return"
@@ -190,14 +207,15 @@ def read_run(npz_path: Path) -> Run | None:
     sweep_run = run_dir.parent.parent / SWEEP_RUN_FILE
     if sweep_run.is_file():
         algo = json.loads(sweep_run.read_text()).get("variant", algo)
-    return Run(algo, str(env_id), seed, run_dir, steps, scores, metric, x_is_env_steps)
+    return Run(algo, str(env_id), seed, run_dir, steps, scores, metric, x_is_env_steps, sustained)
 
 
-def load_runs(log_dir: str | Path, progress: bool = True) -> list[Run]:
+def load_runs(log_dir: str | Path, progress: bool = True, success: str = "any") -> list[Run]:
     """Every run under ``log_dir`` (searched recursively for ``evaluations.npz``).
 
     :param log_dir: an rl-zoo log folder (``-f`` of ``sb3-vsimba train``)
     :param progress: show a progress bar
+    :param success: success criterion, a key of :data:`SUCCESS_CRITERIA`
     :return: the runs
     :raises InputNotFoundError: (a ``FileNotFoundError``) when the folder holds no evaluation
     """
@@ -207,7 +225,7 @@ def load_runs(log_dir: str | Path, progress: bool = True) -> list[Run]:
     files = sorted(log_dir.rglob("evaluations.npz"))
     # No bar without files: an empty folder's error is then the only output.
     bar = tqdm(files, desc="reading runs", disable=not progress or not files)
-    runs = [run for path in bar if (run := read_run(path))]
+    runs = [run for path in bar if (run := read_run(path, success))]
     if not runs:
         raise InputNotFoundError(
             f"No evaluations.npz with evaluations under {log_dir}: train with evaluation on "
@@ -468,7 +486,14 @@ class BenchmarkReport:
             "DMC, success rate on Adroit and Meta-World; each evaluation averages its episodes). Task cells: mean over",
             "seeds [95% bootstrap CI] (seeds). Mean and IQM: over tasks and seeds, 95% stratified bootstrap CI, at the",
             "last evaluation all tasks reached.",
+            "",
+            f"Success rate: {SUCCESS_CRITERIA['any']}.",
         ]
+        if any(run.sustained for run in self.runs):
+            lines[-1] = (
+                f"Success rate: {SUCCESS_CRITERIA['sustained']} where recorded (Adroit), elsewhere "
+                f"{SUCCESS_CRITERIA['any']}."
+            )
         header = "| Task | " + " | ".join(algo_label(algo) for algo in self.algos) + " |"
         rule = "|---|" + "---|" * len(self.algos)
         for benchmark in self._benchmarks():
@@ -558,7 +583,12 @@ class BenchmarkReport:
 
 
 def plot_log_dir(
-    log_dir: str | Path, out_dir: str | Path, reps: int = 2000, seed: int = 0, progress: bool = True
+    log_dir: str | Path,
+    out_dir: str | Path,
+    reps: int = 2000,
+    seed: int = 0,
+    progress: bool = True,
+    success: str = "any",
 ) -> list[Path]:
     """Read every run under ``log_dir`` and write the figures, the table and the curves to ``out_dir``.
 
@@ -567,7 +597,9 @@ def plot_log_dir(
     :param reps: bootstrap resamples per interval
     :param seed: seed of the resampling
     :param progress: show progress bars
+    :param success: success criterion, a key of :data:`SUCCESS_CRITERIA`
     :return: the files written
     """
-    report = BenchmarkReport(load_runs(log_dir, progress=progress), reps=reps, seed=seed, progress=progress)
+    runs = load_runs(log_dir, progress=progress, success=success)
+    report = BenchmarkReport(runs, reps=reps, seed=seed, progress=progress)
     return report.write(out_dir)

@@ -72,8 +72,8 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
     :param action_space: a ``Box`` action space
     :param features_extractor: the shared encoder (its output is detached here)
     :param features_dim: its output width
-    :param hidden_dim: trunk width (128, paper Table 3)
-    :param num_blocks: residual blocks (1, paper Table 3)
+    :param hidden_dim: trunk width (128, paper Table 2)
+    :param num_blocks: residual blocks (1, paper Table 2)
     :param use_layer_norm: keep the LayerNorms (Table 1 (a))
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connections (Table 1 (d))
@@ -247,9 +247,9 @@ class CriticHead(nn.Module):
     :param features_dim: encoder output width
     :param action_dim: action dimension ``A``
     :param n_outputs: logits per head
-    :param hidden_dim: trunk width (512, paper Table 3)
-    :param num_blocks: residual blocks (2, paper Table 3)
-    :param action_embed_dim: action embedding width (128, paper Table 3)
+    :param hidden_dim: trunk width (512, paper Table 2)
+    :param num_blocks: residual blocks (2, paper Table 2)
+    :param action_embed_dim: action embedding width (128, paper Table 2)
     :param use_layer_norm: keep the LayerNorms (Table 1 (a))
     :param input_normalization: keep the action embedding's LayerNorm (Table 1 (b))
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
@@ -405,7 +405,7 @@ def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer]) -> dict[
     return kwargs
 
 
-#: The paper's heads (Table 3): ``net_arch=dict(pi=[128], qf=[512, 512])``.
+#: The paper's heads (Table 2): ``net_arch=dict(pi=[128], qf=[512, 512])``.
 PAPER_HEADS = dict(actor_hidden_dim=128, actor_num_blocks=1, critic_hidden_dim=512, critic_num_blocks=2)
 
 _NET_ARCH_FORMS = (

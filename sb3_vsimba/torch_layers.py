@@ -212,8 +212,8 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     unscaled) and then computes the same function without the scaling passes (see the module docstring).
 
     :param observation_space: a channel-first image ``Box`` (uint8 in [0, 255] unless ``normalized_image``)
-    :param hidden_channels: channels of the stem and blocks (32, paper Table 3)
-    :param num_blocks: number of encoder blocks (2, paper Table 3)
+    :param hidden_channels: channels of the stem and blocks (32, paper Table 2)
+    :param num_blocks: number of encoder blocks (2, paper Table 2)
     :param expansion: pointwise inverted-bottleneck expansion (4, paper section 4.3)
     :param use_layer_norm: keep all LayerNorms (Table 1 (a) "No Normalization Layers" sets False)
     :param input_normalization: keep the input LayerNorm (Table 1 (b) "No Input Normalization" sets False)

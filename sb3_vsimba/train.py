@@ -143,7 +143,7 @@ class VSimbaExperimentManager(ExperimentManager):
       rl-zoo's ``normalize`` is refused (it would sit below the frame stack). ``reward_scaling: false`` for
       ``vsimba_sac`` also passes ``reward_scaling=False`` to the model (Table 1 (g): no scaling at all; otherwise
       ``VSimbaSAC`` would scale the raw rewards itself);
-    - ``gamma`` may be left out: it is then the suite's heuristic discount (paper Table 3), written to the run's
+    - ``gamma`` may be left out: it is then the suite's heuristic discount (paper Table 2), written to the run's
       ``config.yml``;
     - ``frame_stack`` (rl-zoo's key) is the number of stacked frames (the paper's 3);
     - ``replay_buffer_class`` may be a dotted path (``sb3_vsimba.buffers.FrameStackReplayBuffer``); an n-step

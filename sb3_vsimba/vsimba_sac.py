@@ -46,7 +46,7 @@ TARGET_CLIP_WARNING = 0.1
 class VSimbaSAC(PipelineMixin, SAC):
     """Soft Actor-Critic with the V-Simba architecture (Kim et al., "V-Simba").
 
-    The defaults are the paper's hyperparameters (Table 3; docs/recipe.md): AdamW with learning rate 1e-4 and weight
+    The defaults are the paper's hyperparameters (Table 2; docs/recipe.md): AdamW with learning rate 1e-4 and weight
     decay 1e-2 on every parameter (log-temperature included), batch 256, a 1M buffer, ``tau = 5e-3``,
     3-step returns, one gradient step per environment step after 5,000 uniformly random steps, initial
     temperature 0.01, target entropy ``-|A| / 2`` and a single categorical critic.

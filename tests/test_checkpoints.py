@@ -418,6 +418,7 @@ def digest(folder: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
+@pytest.mark.timeout(600)
 def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
     total = 200
     reference = start(tmp_path / "ref", total)
@@ -480,6 +481,7 @@ def test_incomplete_and_damaged_checkpoints_are_never_resumed_from(tmp_path):
 CLI_ENV, CLI_RUN = "vsimba/dmc-cartpole-balance-v0", "vsimba-dmc-cartpole-balance-v0"
 
 
+@pytest.mark.timeout(600)
 def test_cli_resume_continues_a_killed_run(tmp_path):
     """``sb3-vsimba train --checkpoint-freq`` killed after its checkpoint, then ``--resume``: one run of -n steps."""
     logs = tmp_path / "logs"

@@ -415,7 +415,8 @@ def test_adroit_sparse_reward_is_the_suites_success(door):
         _, reward, _, _, info = door.step(still)
         twin_rewards = [twin.step(still)[1] for _ in range(2)]
         assert reward == float(10.0 in twin_rewards)  # gymnasium-robotics: 10 on success, -0.1 otherwise
-        return reward, info
+        assert info["is_sustained_success"] is False  # a few env steps, not DrM's 25 (tests/test_sustained_success.py)
+        return reward, {key: info[key] for key in ("success", "is_success")}
 
     assert step_both() == (0.0, {"success": False, "is_success": False})
     assert step_both(door_angle=1.5) == (1.0, {"success": True, "is_success": True})

@@ -26,6 +26,9 @@ ROOT = Path(__file__).resolve().parent.parent
 YAML_FILES = sorted(path.name for path in (ROOT / "zoo_hyperparams").glob("*.yml"))
 ENV_ID = "vsimba/dmc-cartpole-balance-v0"
 RUN_NAME = "vsimba-dmc-cartpole-balance-v0"
+#: What a build from a fresh clone does not see: .gitignore's entries and caches.
+NOT_SOURCE = (".git", ".venv", "venv", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis")
+NOT_SOURCE += ("logs", "runs", "_build")
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -44,21 +47,7 @@ def run(command: list, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
 def source(tmp_path_factory) -> Path:
     """A copy of the source tree, without what .gitignore leaves out of the repository."""
     copy = tmp_path_factory.mktemp("source") / "sb3-vsimba"
-    ignored = shutil.ignore_patterns(
-        ".git",
-        ".venv",
-        "venv",
-        "build",
-        "dist",
-        "*.egg-info",
-        "__pycache__",
-        ".*_cache",
-        ".hypothesis",
-        "logs",
-        "runs",
-        "_build",
-    )
-    shutil.copytree(ROOT, copy, ignore=ignored)
+    shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(*NOT_SOURCE))
     return copy
 
 
@@ -140,7 +129,7 @@ def test_wheel_trains_outside_the_checkout_with_the_yaml_values(dist, tmp_path):
         used = dict(yaml.load(file, Loader=yaml.UnsafeLoader))
     with open(ROOT / "zoo_hyperparams" / "vsimba_sac.yml") as file:
         paper = yaml.safe_load(file)[ENV_ID]
-    assert paper["learning_rate"] == 1e-4 and paper["n_steps"] == 3  # the paper's Table 3 values, as a sanity check
+    assert paper["learning_rate"] == 1e-4 and paper["n_steps"] == 3  # the paper's Table 2 values, as a sanity check
     gamma = min(max(1 - 5 / (1000 / 8), 0.95), 0.995)  # the heuristic discount of 125 agent steps per episode
     assert used == {**paper, **overrides, "gamma": pytest.approx(gamma)}
     assert (params.parent / f"{RUN_NAME}.zip").is_file()

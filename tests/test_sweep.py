@@ -162,6 +162,7 @@ def test_dry_run_prints_every_run_and_starts_nothing(tmp_path, capsys):
         (["--tasks", "dmc-cheetah-run", "--variants", "no-lnn"], r"Unknown variant 'no-lnn'\. Did you mean: no-ln"),
         (["--tasks", "dmc-cheetah-run", "--seeds", "4-0"], "the first seed must not exceed the last"),
         (["--tasks", "dmc-cheetah-run", "-f", "logs"], "-f cannot be passed to a sweep's runs"),
+        (["--tasks", "dmc-cheetah-run", "--env", "vsimba/dmc-cheetah-run-v0"], "--env cannot be passed.*use --tasks"),
         (["--tasks", "dmc-cheetah-run", "--hyperparams", "policy:DrQv2"], "Quote strings inside the value"),
         (["--tasks", "dmc-cheetah-run", "--address", "127.0.0.1:1"], "No Ray cluster answers at --address 127.0.0.1:1"),
         (

@@ -1,4 +1,4 @@
-"""zoo_hyperparams/*.yml against the paper's task list and Table 3, and the V-Simba Optuna search space."""
+"""zoo_hyperparams/*.yml against the paper's task list and Table 2, and the V-Simba Optuna search space."""
 
 import inspect
 
@@ -47,7 +47,7 @@ def test_tasks_are_the_paper_29_plus_the_demos(algo):
 
 def test_vsimba_values_are_the_papers():
     entry = load("vsimba_sac")[PAPER_TASKS["dmc-medium"][0]]
-    # Table 3 and docs/recipe.md, written out here independently of VSimbaSAC's defaults.
+    # Table 2 and docs/recipe.md, written out here independently of VSimbaSAC's defaults.
     assert entry["policy"] == "CnnPolicy"
     assert entry["n_timesteps"] * 2 == 1_000_000  # 1M environment steps at action repeat 2
     assert entry["frame_stack"] == 3 and entry["reward_scaling"] is True

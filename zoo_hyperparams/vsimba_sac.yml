@@ -1,4 +1,4 @@
-# rl-zoo3 hyperparameters of VSimbaSAC: the paper's single set for all 29 tasks (Table 3; docs/recipe.md).
+# rl-zoo3 hyperparameters of VSimbaSAC: the paper's single set for all 29 tasks (Table 2; docs/recipe.md).
 # `sb3-vsimba train --env ID` reads this file; override a value with `--hyperparams key:value`.
 #
 # Not written here because sb3-vsimba's trainer sets them per task (sb3_vsimba.train.VSimbaExperimentManager):

@@ -273,6 +273,37 @@ def table_pendulum_learning(csv_path: Path) -> tuple[list[str], list[list[str]]]
     return ["env steps", *(f"{s:,}" for s in steps)], body
 
 
+def _pixel_curves(csv_path: Path) -> dict[str, list[tuple[int, float]]]:
+    curves: dict[str, list[tuple[int, float]]] = {}
+    for row in read_csv(csv_path):
+        curves.setdefault(row["pipeline"], []).append((int(row["env_steps"]), float(row["mean_eval_return"])))
+    return {name: sorted(points) for name, points in curves.items()}
+
+
+def plot_pixel_reward_scaling(app: Sphinx, csv_path: Path, png_path: Path) -> None:
+    """Evaluation return per pipeline against env steps (``benchmarks/pixel_reward_scaling.py``)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6))
+    ax = fig.subplots()
+    for name, points in _pixel_curves(csv_path).items():
+        ax.plot([x for x, _ in points], [y for _, y in points], marker="o", markersize=3, label=name)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title("DMC cartpole-balance from pixels, default VSimbaSAC", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+
+
+def table_pixel_reward_scaling(csv_path: Path) -> tuple[list[str], list[list[str]]]:
+    curves = _pixel_curves(csv_path)
+    steps = sorted({x for points in curves.values() for x, _ in points})
+    body = [[name, *(f"{dict(points).get(s, float('nan')):.1f}" for s in steps)] for name, points in curves.items()]
+    return ["pipeline", *(f"{s:,} env steps" for s in steps)], body
+
+
 #: Column labels of the architectures of ``benchmarks/diagnostics_compare.py``.
 ARCH_LABELS = {"vsimba": "V-Simba", "drqv2": "DrQ-v2", "impala": "IMPALA"}
 
@@ -311,10 +342,12 @@ def table_diagnostics_compare(csv_path: Path) -> tuple[list[str], list[list[str]
 PLOTS: dict[str, Callable[[Sphinx, Path, Path], None]] = {
     "pendulum_learning": plot_pendulum_learning,
     "diagnostics_compare": plot_diagnostics_compare,
+    "pixel_reward_scaling": plot_pixel_reward_scaling,
 }
 TABLES: dict[str, Callable[[Path], tuple[list[str], list[list[str]]]]] = {
     "pendulum_learning": table_pendulum_learning,
     "diagnostics_compare": table_diagnostics_compare,
+    "pixel_reward_scaling": table_pixel_reward_scaling,
 }
 
 

@@ -13,6 +13,10 @@ from sb3_vsimba.envs.wrappers import ActionRepeat, EpisodeSuccess, PixelObservat
 #: the scene off. A fixed camera keeps the background still, which pixel encoders need.
 DEFAULT_CAMERA = "vil_camera"
 
+#: Env steps with the goal achieved that an episode must exceed to count as a sustained success: the criterion
+#: of the DrM and VRL3 evaluation code that the paper compares against (``info["is_sustained_success"]``).
+SUSTAINED_SUCCESS_STEPS: dict[str, int] = {"door": 25, "hammer": 25, "pen": 20}
+
 
 def make_adroit_env(
     task: str,
@@ -22,14 +26,17 @@ def make_adroit_env(
     action_repeat: int = ACTION_REPEAT,
     shadows: bool = True,
     render_mode: str | None = "rgb_array",
+    episode_length: int | None = None,
 ) -> gym.Env:
     """An Adroit task with pixel observations only (no robot state): ``Box(0, 255, (3, H, W), uint8)``.
 
-    200 simulator steps (100 agent steps) end an episode with ``truncated=True``; the tasks never
-    terminate. With ``sparse=True`` (the paper's setting) the reward is success in {0, 1} per agent
-    step; gymnasium-robotics' own sparse reward (10 on success, -0.1 otherwise) is replaced.
+    200 simulator steps (100 agent steps; ``episode_length`` changes it) end an episode with
+    ``truncated=True``; the tasks never terminate. With ``sparse=True`` (the paper's setting) the reward
+    is success in {0, 1} per agent step; gymnasium-robotics' own sparse reward (10 on success, -0.1
+    otherwise) is replaced.
     ``info["success"]`` is this agent step's success, ``info["is_success"]`` success so far in the
-    episode. Registered as ``vsimba/adroit-<task>[-sparse]-v0``.
+    episode, ``info["is_sustained_success"]`` whether the goal held on more than
+    :data:`SUSTAINED_SUCCESS_STEPS` env steps so far. Registered as ``vsimba/adroit-<task>[-sparse]-v0``.
 
     :param task: ``"door"``, ``"hammer"`` or ``"pen"``
     :param sparse: reward = success (default) instead of gymnasium-robotics' dense reward
@@ -39,9 +46,15 @@ def make_adroit_env(
     :param shadows: render shadows (the default); ``False`` renders faster on CPU but changes
         the images (docs/recipe.md, Headless rendering)
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
+    :param episode_length: simulator steps per episode (``None``: gymnasium-robotics' 200 for every task; the
+        ``pen-v0`` of the DrM / VRL3 code that the paper compares against has 100, README "Reproducing the paper")
     :return: the pixel env
     """
     check_render_mode(render_mode)
+    if episode_length is None:
+        episode_length = SUITES["adroit"].env_steps_per_episode
+    if isinstance(episode_length, bool) or not isinstance(episode_length, int) or episode_length < 1:
+        raise ValueError(f"episode_length must be a positive int (simulator steps), got {episode_length!r}")
     if task not in ADROIT_TASKS:
         raise unknown_name_error("Adroit task", task, ADROIT_TASKS)
     gymnasium_robotics = import_extra("gymnasium_robotics", "adroit")
@@ -52,9 +65,9 @@ def make_adroit_env(
         camera,
         shadows,
         reward_type="sparse" if sparse else "dense",
-        max_episode_steps=SUITES["adroit"].env_steps_per_episode,
+        max_episode_steps=episode_length,
     )
     env = ActionRepeat(env, action_repeat)
     if sparse:
         env = SuccessReward(env)
-    return PixelObservation(EpisodeSuccess(env), image_size)
+    return PixelObservation(EpisodeSuccess(env, sustained_steps=SUSTAINED_SUCCESS_STEPS[task]), image_size)

@@ -48,7 +48,8 @@ class ActionRepeat(gym.Wrapper):
 
     The episode ends at the first sub-step that terminates or truncates. The returned ``info`` is
     the last sub-step's, except that its ``"success"`` (when the suite reports one) is whether any
-    sub-step succeeded, so that success reached mid-repeat is not lost.
+    sub-step succeeded, so that success reached mid-repeat is not lost, and ``"success_steps"`` counts
+    the sub-steps (env steps) that succeeded, for :class:`EpisodeSuccess`'s sustained criterion.
 
     :param env: the environment to wrap
     :param repeat: sub-steps per agent step (>= 1)
@@ -62,15 +63,15 @@ class ActionRepeat(gym.Wrapper):
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         total_reward = 0.0
-        success = False
+        success_steps = 0
         for _ in range(self.repeat):
             observation, reward, terminated, truncated, info = self.env.step(action)
             total_reward += float(reward)
-            success = success or bool(info.get("success", False))
+            success_steps += bool(info.get("success", False))
             if terminated or truncated:
                 break
         if "success" in info:
-            info = {**info, "success": success}
+            info = {**info, "success": success_steps > 0, "success_steps": success_steps}
         return observation, total_reward, terminated, truncated, info
 
 
@@ -94,22 +95,37 @@ class EpisodeSuccess(gym.Wrapper):
     ``is_success`` from the last info of the episode only; carrying the running "any" makes the two
     agree. ``info["success"]`` (this step's success) is left as the suite reports it.
 
+    With ``sustained_steps``, every info also carries ``"is_sustained_success"``: whether success held on
+    more than ``sustained_steps`` env steps of the episode so far (counted through :class:`ActionRepeat`'s
+    ``"success_steps"``), the criterion of the DrM / VRL3 Adroit evaluation code (issue 13).
+
     :param env: the environment to wrap (its infos carry ``"success"``)
+    :param sustained_steps: env steps with success that a sustained success must exceed (``None``: not recorded)
     """
 
-    def __init__(self, env: gym.Env) -> None:
+    def __init__(self, env: gym.Env, sustained_steps: int | None = None) -> None:
         super().__init__(env)
         self._succeeded = False
+        self.sustained_steps = sustained_steps
+        self._success_steps = 0
+
+    def _flags(self) -> dict[str, bool]:
+        flags = {"is_success": self._succeeded}
+        if self.sustained_steps is not None:
+            flags["is_sustained_success"] = self._success_steps > self.sustained_steps
+        return flags
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         observation, info = self.env.reset(seed=seed, options=options)
         self._succeeded = False
-        return observation, {**info, "is_success": False}
+        self._success_steps = 0
+        return observation, {**info, **self._flags()}
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         observation, reward, terminated, truncated, info = self.env.step(action)
         self._succeeded = self._succeeded or bool(info["success"])
-        return observation, reward, terminated, truncated, {**info, "is_success": self._succeeded}
+        self._success_steps += int(info.get("success_steps", bool(info["success"])))
+        return observation, reward, terminated, truncated, {**info, **self._flags()}
 
 
 class PixelObservation(gym.ObservationWrapper):

@@ -18,8 +18,10 @@ from sb3_vsimba.sweep.state import status_table, sweep_status
 
 def _parser() -> argparse.ArgumentParser:
     variants = "; ".join(f"{variant.name}: {variant.description}" for variant in VARIANTS.values())
+    # No abbreviations: `--env` and `--seed` (train options it refuses) would become --env-kwargs and --seeds.
     parser = argparse.ArgumentParser(
         prog="sb3-vsimba sweep",
+        allow_abbrev=False,
         description="Run a grid of tasks x seeds x variants, each run an `sb3-vsimba train`, on Ray (a local Ray "
         "without --address). Finished runs are skipped and unfinished ones resume from their newest checkpoint "
         "when the same command runs again. Other options are `sb3-vsimba train` options for every run.",

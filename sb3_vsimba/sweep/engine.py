@@ -298,8 +298,6 @@ def run_sweep(
         )
     if gpus_per_run is not None and gpus_per_run > 1 and gpus_per_run != int(gpus_per_run):
         raise ValueError(f"--gpus-per-run above 1 must be a whole number (Ray's rule), got {gpus_per_run}")
-    if address is not None:
-        _check_reachable(address)
     storage = Path(storage).resolve()
     runs = plan_runs(storage, tasks, seeds, variants, n_timesteps, hyperparams, env_kwargs, train_options)
     memory = None if memory_per_run is None else parse_bytes(memory_per_run)
@@ -308,6 +306,8 @@ def run_sweep(
         gpus = gpus_per_run if gpus_per_run is not None else float(_local_gpus() > 0)
         print(describe(runs, cpus_per_run, gpus, memory))
         return SweepResult(storage, runs)
+    if address is not None:
+        _check_reachable(address)  # before anything is written
     todo = [run for run in runs if not is_done(run.folder)]
     result = SweepResult(storage, runs)
     storage.mkdir(parents=True, exist_ok=True)

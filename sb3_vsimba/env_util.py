@@ -76,7 +76,9 @@ def make_vsimba_env(
     :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
     :param frame_stack: frames per observation (3 in the paper, Appendix E); 1 leaves single frames
     :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (on for training, docs/recipe.md,
-        Reward scaling; turn it off for evaluation envs)
+        Reward scaling; turn it off for evaluation envs). Without it, ``VSimbaSAC``'s default
+        ``reward_scaling="auto"`` scales the rewards itself: for the Table 1 (g) ablation pass
+        ``reward_scaling=False`` to both
     :param gamma: discount of the reward scaling's return; ``None``: the suite's heuristic discount
     :param env_kwargs: passed to the env: ``image_size``, ``camera``, ``action_repeat``, ``shadows``
     :param vec_env_kwargs: passed to the VecEnv class, e.g. ``{"start_method": "spawn"}``

@@ -312,6 +312,9 @@ class PipelineMixin(OffPolicyAlgorithm):
         file = open_path(path, "r", verbose=self.verbose, suffix="pkl")
         try:
             self.replay_buffer = None
+            if th.cuda.is_available():
+                # Hand the old store's memory back to the driver: storage_device="auto" decides from the free memory.
+                th.cuda.empty_cache()
             super().load_replay_buffer(file, truncate_last_traj)
         finally:
             if not isinstance(path, io.BufferedIOBase):

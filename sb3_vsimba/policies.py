@@ -26,6 +26,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_vsimba.distributional import expected_value, make_support
+from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.torch_layers import (
     ResidualMLP,
     RunningObsNormalizer,
@@ -187,7 +188,7 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
     def get_std(self) -> th.Tensor:
         """gSDE's standard deviation matrix (SB3's ``Actor.get_std``; SB3 logs its mean as ``train/std``)."""
         if not self.use_sde:
-            raise ValueError("get_std() is only for gSDE: the actor was built with use_sde=False.")
+            raise InvalidValueError("get_std() is only for gSDE: the actor was built with use_sde=False.")
         return self.action_dist.get_std(self.log_std)  # type: ignore[arg-type,attr-defined]
 
     def reset_noise(self, batch_size: int = 1) -> None:
@@ -196,7 +197,7 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
         :param batch_size: number of exploration matrices
         """
         if not self.use_sde:
-            raise ValueError("reset_noise() is only for gSDE: the actor was built with use_sde=False.")
+            raise InvalidValueError("reset_noise() is only for gSDE: the actor was built with use_sde=False.")
         self.action_dist.sample_weights(self.log_std, batch_size=batch_size)  # type: ignore[arg-type,attr-defined]
 
     def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -323,9 +324,9 @@ class VSimbaQNetworks(nn.Module):
     ):
         super().__init__()
         if critic_type not in CRITIC_TYPES:
-            raise ValueError(f"critic_type must be one of {CRITIC_TYPES}, got {critic_type!r}.")
+            raise InvalidValueError(f"critic_type must be one of {CRITIC_TYPES}, got {critic_type!r}.")
         if n_critics < 1:
-            raise ValueError(f"n_critics must be at least 1, got {n_critics}.")
+            raise InvalidValueError(f"n_critics must be at least 1, got {n_critics}.")
         self.critic_type = critic_type
         n_outputs = n_atoms if critic_type == "categorical" else 1
         self.heads = nn.ModuleList(
@@ -421,7 +422,7 @@ def _head_from_list(layers: Any, net_arch: Any, head: str) -> tuple[int, int]:
         or not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in layers)
         or len(set(layers)) != 1
     ):
-        raise ValueError(
+        raise InvalidValueError(
             f"net_arch={net_arch!r}: the {head} entry {layers!r} has no V-Simba equivalent. A V-Simba head is a "
             "residual MLP whose blocks all have one width. Supported forms: " + _NET_ARCH_FORMS + "."
         )
@@ -439,7 +440,7 @@ def net_arch_to_heads(net_arch: list[int] | dict[str, list[int]]) -> dict[str, i
     """
     if isinstance(net_arch, dict):
         if set(net_arch) != {"pi", "qf"}:
-            raise ValueError(
+            raise InvalidValueError(
                 f"net_arch={net_arch!r}: a dict needs exactly the keys 'pi' and 'qf' (as SB3's SAC). Supported "
                 "forms: " + _NET_ARCH_FORMS + "."
             )
@@ -474,9 +475,9 @@ class VSimbaPolicy(BasePolicy):
     All switches of the paper's ablation study (Table 1) are constructor arguments (pass them through
     ``policy_kwargs``): ``use_layer_norm=False`` (a), ``input_normalization=False`` (b),
     ``layer_norm_affine=False`` (c), ``use_residual=False`` (d), ``critic_type="mse"`` (f); weight decay (e)
-    is ``optimizer_kwargs=dict(weight_decay=0.0)`` and reward scaling (g) is an environment wrapper
-    (``make_vsimba_env(..., reward_scaling=False)``). The layer switches reach the features extractor too
-    when its constructor takes them (all V-Simba extractors do).
+    is ``optimizer_kwargs=dict(weight_decay=0.0)``; reward scaling (g) is off with
+    ``make_vsimba_env(..., reward_scaling=False)`` and ``VSimbaSAC(..., reward_scaling=False)``. The layer switches
+    reach the features extractor too when its constructor takes them (all V-Simba extractors do).
 
     :param observation_space: observation space
     :param action_space: a ``Box`` action space
@@ -561,7 +562,7 @@ class VSimbaPolicy(BasePolicy):
                 ("clip_mean", clip_mean, 2.0),
             ):
                 if value != default:
-                    raise ValueError(
+                    raise InvalidValueError(
                         f"{name}={value!r} only configures gSDE, as in SB3's SAC: pass use_sde=True with it, or drop "
                         f"it (without gSDE the actor's log-std is a learned output bounded to [{LOG_STD_MIN:g}, "
                         f"{LOG_STD_MAX:g}])."
@@ -575,14 +576,14 @@ class VSimbaPolicy(BasePolicy):
         if net_arch is not None:
             given = [name for name, value in heads.items() if value is not None]
             if given:
-                raise ValueError(
+                raise InvalidValueError(
                     f"Pass either net_arch={net_arch!r} or {', '.join(given)}, not both: net_arch sets the widths and "
                     "residual blocks of both heads."
                 )
             heads = net_arch_to_heads(net_arch)
         heads = {name: PAPER_HEADS[name] if value is None else value for name, value in heads.items()}
         if not isinstance(action_space, spaces.Box):
-            raise ValueError(f"VSimbaPolicy needs a continuous Box action space, got {action_space}.")
+            raise InvalidValueError(f"VSimbaPolicy needs a continuous Box action space, got {action_space}.")
         if optimizer_kwargs is None:
             optimizer_kwargs = default_optimizer_kwargs(optimizer_class)
         self.ablations = dict(
@@ -636,7 +637,7 @@ class VSimbaPolicy(BasePolicy):
         )
         self._build(lr_schedule)
         if use_sde and not getattr(self.actor, "use_sde", False):
-            raise ValueError(f"{type(self).__name__}'s actor does not support gSDE: pass use_sde=False.")
+            raise InvalidValueError(f"{type(self).__name__}'s actor does not support gSDE: pass use_sde=False.")
 
     def _build(self, lr_schedule: Schedule) -> None:
         encoder = self.make_features_extractor()

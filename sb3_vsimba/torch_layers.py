@@ -31,6 +31,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_vsimba.errors import InvalidValueError
+
 #: The constant appended before L2 normalisation (SimbaV2's "shift"); docs/recipe.md, Predictor heads.
 SHIFT_CONSTANT = 3.0
 
@@ -244,14 +246,14 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         out_h, out_w = encoder_output_size(height, num_blocks), encoder_output_size(width, num_blocks)
         if out_h < 1 or out_w < 1:
             min_size = 2 ** (num_blocks + 2) - 1
-            raise ValueError(
+            raise InvalidValueError(
                 f"VSimbaEncoder: images of {height}x{width} pixels are too small for {num_blocks} blocks "
                 f"(the feature map would be {out_h}x{out_w}); height and width must be at least {min_size}. "
                 "Render larger images (the paper uses 84x84) or pass fewer `num_blocks`."
             )
         natural_dim = hidden_channels * out_h * out_w
         if features_dim is not None and features_dim < 1:
-            raise ValueError(f"VSimbaEncoder: features_dim must be a positive int or None, got {features_dim}.")
+            raise InvalidValueError(f"VSimbaEncoder: features_dim must be a positive int or None, got {features_dim}.")
         super().__init__(observation_space, features_dim=features_dim or natural_dim)
         self.offset = 0.0 if normalized_image else 0.5
         use_input_norm = use_layer_norm and input_normalization
@@ -336,7 +338,7 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         return AddOnEdges.apply(out, edges, rows, cols)
 
 
-class ImageSpaceError(ValueError, AssertionError):
+class ImageSpaceError(InvalidValueError, AssertionError):
     """A space an image encoder cannot read: a ``ValueError``, and an ``AssertionError`` as SB3's ``NatureCNN``
     raises for the same spaces (code written for SB3, its tests included, catches that)."""
 
@@ -363,7 +365,7 @@ def check_image_space(observation_space: spaces.Space, normalized_image: bool = 
         )
     shape = observation_space.shape
     if int(np.argmin(shape)) != 0:
-        raise ValueError(
+        raise InvalidValueError(
             f"VSimbaEncoder expects channel-first images (C, H, W), got shape {shape}. SB3 transposes channel-last "
             "image envs automatically inside learn(); outside it, wrap the VecEnv with VecTransposeImage."
         )
@@ -499,7 +501,7 @@ class SimbaStateExtractor(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: spaces.Box, input_normalization: bool = True):
         if not isinstance(observation_space, spaces.Box):
-            raise ValueError(f"SimbaStateExtractor needs a Box observation space, got {observation_space}.")
+            raise InvalidValueError(f"SimbaStateExtractor needs a Box observation space, got {observation_space}.")
         dim = math.prod(observation_space.shape)
         self.input_normalization = input_normalization
         super().__init__(observation_space, features_dim=dim + 1 if input_normalization else dim)
@@ -542,7 +544,7 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         **encoder_kwargs,
     ):
         if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(f"MultiInputPolicy needs a Dict observation space, got {observation_space}.")
+            raise InvalidValueError(f"MultiInputPolicy needs a Dict observation space, got {observation_space}.")
         image_keys = sorted(k for k, s in observation_space.spaces.items() if is_image_space(s, normalized_image=True))
         vector_keys = sorted(k for k in observation_space.spaces if k not in image_keys)
         encoders = {

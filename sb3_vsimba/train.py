@@ -228,10 +228,13 @@ class VSimbaExperimentManager(ExperimentManager):
                 raise InvalidValueError(f"--overlap-env is an option of {ALGO} (VSimbaSAC), not of {self.algo}")
             hyperparams["overlap_env"] = True
         if reward_scaling and not self.is_vsimba_env:
-            raise InvalidValueError(
-                f"reward_scaling is the V-Simba pipeline's VecReturnScaling, for vsimba/... ids only; {env_id} is "
-                "built by rl-zoo: use its `normalize` key instead."
-            )
+            if self.algo != ALGO:
+                raise InvalidValueError(
+                    f"reward_scaling is the V-Simba pipeline's VecReturnScaling, for vsimba/... ids only; {env_id} is "
+                    "built by rl-zoo: use its `normalize` key instead."
+                )
+            # Not a V-Simba id: VSimbaSAC scales the rewards itself (its "auto" default does so on a raw env anyway).
+            hyperparams["reward_scaling"] = True
         buffer_class = hyperparams.get("replay_buffer_class")
         if isinstance(buffer_class, str) and "." in buffer_class:
             hyperparams["replay_buffer_class"] = get_class_by_name(buffer_class)

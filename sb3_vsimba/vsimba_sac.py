@@ -16,13 +16,14 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import obs_as_tensor
-from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecFrameStack, VecNormalize, unwrap_vec_wrapper
 from torch.nn import functional as F
 
 from sb3_vsimba.augmentations import random_shift
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
 from sb3_vsimba.buffers import FrameStackReplayBuffer, MemoryEfficientNStepReplayBuffer
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target, edge_mass
+from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.pipeline import PipelineMixin
 from sb3_vsimba.policies import (
     CnnPolicy,
@@ -171,12 +172,14 @@ class VSimbaSAC(PipelineMixin, SAC):
         self.compile = compile
         self.overlap_env = overlap_env
         self.prefetch = prefetch
-        if reward_scaling not in ("auto", True, False):
-            raise ValueError(
+        if isinstance(reward_scaling, (bool, np.bool_)):
+            reward_scaling = bool(reward_scaling)
+        elif reward_scaling != "auto":
+            raise InvalidValueError(
                 f"reward_scaling must be 'auto' (scale unless the env already normalises rewards), True or False, "
                 f"got {reward_scaling!r}"
             )
-        self.reward_scaling = reward_scaling
+        self.reward_scaling: bool | str = reward_scaling
         self.reward_scaler: RewardScaler | None = None
         self._target_clip_window = (0.0, 0)
         self._target_clip_warned = False
@@ -281,6 +284,7 @@ class VSimbaSAC(PipelineMixin, SAC):
             return  # loaded without an env: decided by set_env()
         vec_normalize = self._vec_normalize_env
         env_scales = vec_normalize is not None and bool(vec_normalize.norm_reward)
+        self._refuse_nested_reward_normalization()
         wanted = self.reward_scaling is True or (self.reward_scaling == "auto" and not env_scales)
         if not wanted:
             if self.reward_scaler is not None:
@@ -300,9 +304,7 @@ class VSimbaSAC(PipelineMixin, SAC):
                 print(f"VSimbaSAC: no reward scaling by the algorithm ({reason}).")
             return
         if self.reward_scaler is None:
-            support = [self.policy_kwargs.get("v_min", -5.0), self.policy_kwargs.get("v_max", 5.0)]
-            bound = min(abs(v) for v in support)
-            self.reward_scaler = RewardScaler(self.n_envs, self.gamma, support_bound=bound)
+            self.reward_scaler = RewardScaler(self.n_envs, self.gamma, support_bound=self._support_bound())
         else:
             self.reward_scaler.set_num_envs(self.n_envs)
         if self.verbose >= 1:
@@ -312,6 +314,34 @@ class VSimbaSAC(PipelineMixin, SAC):
                 + (f", instead of the env's {type(vec_normalize).__name__}" if env_scales else "")
                 + "; reward_scaling=False turns it off."
             )
+
+    def _support_bound(self) -> float:
+        """How far the scaled returns may reach: the smaller distance from 0 to a bound of the critic's support (a
+        one-sided support, e.g. ``v_max=0`` for all-negative rewards, uses its other bound); 5 for a scalar critic."""
+        support = getattr(self.critic.q_networks, "support", None)
+        if support is None or not self.critic.q_networks.categorical:
+            return 5.0
+        v_min, v_max = float(support[0]), float(support[-1])
+        if not v_min <= 0.0 <= v_max or v_min == v_max:
+            raise InvalidValueError(
+                f"The critic's support [{v_min:g}, {v_max:g}] does not contain 0, so no reward scale fits returns "
+                "into it: choose v_min <= 0 <= v_max in policy_kwargs, or turn the scaling off (reward_scaling=False)."
+            )
+        return min(abs(v) for v in (v_min, v_max) if v != 0.0)
+
+    def _refuse_nested_reward_normalization(self) -> None:
+        """SB3 reads raw rewards from the outermost ``VecNormalize`` only; one that normalises rewards below it would
+        hand already-scaled rewards to the replay buffer, scaled again at sampling."""
+        env = self.env
+        outer = self._vec_normalize_env
+        while isinstance(env, VecEnvWrapper):
+            if isinstance(env, VecNormalize) and env is not outer and env.norm_reward:
+                raise InvalidValueError(
+                    f"The env has a {type(env).__name__} with norm_reward=True below its outermost "
+                    f"{type(outer).__name__}: its rewards would be scaled twice. Keep one VecNormalize that "
+                    "normalises rewards, outermost (make_vsimba_env puts VecReturnScaling there)."
+                )
+            env = env.venv
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
@@ -555,7 +585,6 @@ class VSimbaSAC(PipelineMixin, SAC):
             features = self.critic.extract_features(observations, encoder)
             with th.no_grad():
                 next_features = self.critic.extract_features(next_observations, encoder)
-                next_actor_features = self.policy.actor_features(next_observations, next_features)
 
             # 1. Actor, on detached features (or its own encoder's); only the actor's weights get gradients.
             alpha = actor_alpha = self._ent_coef()
@@ -578,7 +607,10 @@ class VSimbaSAC(PipelineMixin, SAC):
                 logs["ent_coef_loss"].append(ent_coef_loss.detach())
                 alpha = self._ent_coef()
 
-            # 3. Critic and encoder, towards the target of the new actor and temperature.
+            # 3. Critic and encoder, towards the target of the new actor and temperature (with its own encoder, when
+            # not shared, after the actor step: the features of next_features otherwise).
+            with th.no_grad():
+                next_actor_features = self.policy.actor_features(next_observations, next_features)
             target = self._critic_target(next_features, data.rewards, discounts, data.dones, alpha, next_actor_features)
             critic_loss = self._critic_loss_to(features, data.actions, target)
             self.critic.optimizer.zero_grad()

@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from sb3_vsimba import ResumableCheckpointCallback, VecPaddedFrameStack, VecReturnScaling, VSimbaSAC, resume
 from sb3_vsimba import vsimba_sac as vsimba_sac_module
 from sb3_vsimba.distributional import categorical_td_target, edge_mass, make_support
+from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.vec_env import RewardScaler, SamplingNormalizer
 
 pytestmark = [
@@ -123,9 +124,21 @@ def test_auto_rule_on_each_kind_of_env(wrap, setting, scaled_by_algorithm):
         assert model._sampling_env() is model.get_vec_normalize_env()
 
 
-def test_bad_setting_is_refused():
-    with pytest.raises(ValueError, match="reward_scaling must be 'auto'"):
-        make_model(raw_env(), reward_scaling="yes")
+@pytest.mark.parametrize("setting", ["yes", 1, None])
+def test_bad_setting_is_refused(setting):
+    with pytest.raises(InvalidValueError, match="reward_scaling must be 'auto'"):
+        make_model(raw_env(), reward_scaling=setting)
+
+
+def test_numpy_bools_count_as_bools():
+    assert make_model(VecReturnScaling(raw_env(), gamma=GAMMA), reward_scaling=np.True_).reward_scaler is not None
+    assert make_model(raw_env(), reward_scaling=np.False_).reward_scaler is None
+
+
+def test_a_reward_normalising_vec_normalize_below_the_outermost_one_is_refused():
+    nested = VecNormalize(VecReturnScaling(raw_env(frames=False), gamma=GAMMA), norm_obs=True, norm_reward=False)
+    with pytest.raises(InvalidValueError, match=r"norm_reward=True below its outermost VecNormalize: .* scaled twice"):
+        make_model(nested)
 
 
 def test_verbose_says_once_what_was_done(capsys):
@@ -359,6 +372,19 @@ def test_the_support_is_a_policy_keyword():
     support = model.critic.q_networks.support
     assert support.shape == (41,) and support[0] == -20 and support[-1] == 20
     assert model.reward_scaler.support_bound == 20.0
+
+
+@pytest.mark.parametrize(("v_min", "v_max", "bound"), [(-10.0, 0.0, 10.0), (0.0, 3.0, 3.0), (-2.0, 8.0, 2.0)])
+def test_the_scaler_fits_one_sided_and_asymmetric_supports(v_min, v_max, bound):
+    kwargs = {**TINY_POLICY, "v_min": v_min, "v_max": v_max}
+    assert make_model(raw_env(frames=False), policy_kwargs=kwargs).reward_scaler.support_bound == bound
+
+
+def test_a_support_without_zero_is_refused_with_the_fixes():
+    with pytest.raises(InvalidValueError, match=r"support \[1, 5\] does not contain 0.* \(reward_scaling=False\)"):
+        make_model(raw_env(frames=False), policy_kwargs={**TINY_POLICY, "v_min": 1.0, "v_max": 5.0})
+    model = make_model(raw_env(frames=False), reward_scaling=False, policy_kwargs={**TINY_POLICY, "v_min": 1.0})
+    assert model.reward_scaler is None
 
 
 def test_sampling_normalizer_without_vec_normalize_leaves_observations():

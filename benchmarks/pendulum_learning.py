@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import tempfile
 import time
 
 import numpy as np
@@ -26,7 +27,11 @@ from sb3_vsimba import VSimbaSAC
 
 def run(seed: int, timesteps: int, eval_freq: int, reward_scaling: bool | str) -> list[tuple[int, float]]:
     eval_env = make_vec_env("Pendulum-v1", n_envs=1, seed=seed + 1000)
-    callback = EvalCallback(eval_env, n_eval_episodes=10, eval_freq=eval_freq, deterministic=True, verbose=1)
+    # EvalCallback keeps its evaluations (evaluations_results) only when it has a log_path.
+    log_path = tempfile.mkdtemp(prefix="pendulum_eval_")
+    callback = EvalCallback(
+        eval_env, n_eval_episodes=10, eval_freq=eval_freq, deterministic=True, log_path=log_path, verbose=1
+    )
     model = VSimbaSAC("MlpPolicy", "Pendulum-v1", seed=seed, reward_scaling=reward_scaling)
     start = time.time()
     model.learn(timesteps, callback=callback)

@@ -15,7 +15,8 @@ warmed up alike; the timed phases of the modes alternate over ``--rounds`` round
 hits them alike. Against the sequential mode's env time ``E`` and update time ``U`` (the costs of the parts), each
 mode prints ``wall / (E + U)`` (sequential: about 1 plus the rest of the loop) beside the ideal of a perfect
 overlap, ``max(E, U) / (E + U)``, and ``wall / max(E, U)``. The overlap shows where ``E`` and ``U`` are of the same
-order: on a CPU, a small ``--batch-size``.
+order: on a CPU, a small ``--batch-size`` (one per ``--env-id``, or one for all), and ``LP_NUM_THREADS=1`` so that
+Mesa's software renderer (llvmpipe, which otherwise rasterises on every core) leaves the update its core.
 
 The projection "h / 1M env steps" is the learning phase's seconds per transition times the 500k transitions of 1M
 simulator steps (action repeat 2), i.e. the paper's training budget on this machine (the 5k warm-up steps, about 1%,
@@ -23,7 +24,7 @@ are counted at the learning rate).
 
     MUJOCO_GL=egl python benchmarks/learn_throughput.py [--env-id vsimba/dmc-walker-run-v0 ...] [--n-envs 1 2]
         [--warmup 200] [--learn 20] [--rounds 1] [--overlap] [--prefetch] [--vec-env auto|dummy|subproc]
-        [--batch-size 256] [--device cpu] [--threads 1] [--compile] [--storage-device cuda|auto]
+        [--batch-size 256 ...] [--device cpu] [--threads 1] [--compile] [--storage-device cuda|auto]
 """
 
 from __future__ import annotations
@@ -61,7 +62,9 @@ def timed(function: Callable[..., Any], totals: dict[str, float], key: str, sync
     return wrapper
 
 
-def build(args: argparse.Namespace, env_id: str, n_envs: int, settings: dict[str, bool]) -> tuple[VSimbaSAC, dict]:
+def build(
+    args: argparse.Namespace, env_id: str, n_envs: int, batch_size: int, settings: dict[str, bool]
+) -> tuple[VSimbaSAC, dict]:
     """A model on a fresh env stack, its VecEnv's ``step_async`` / ``step_wait`` and its ``train`` timed into the
     returned totals (``env``, ``train``)."""
     vec_env_cls = SubprocVecEnv if args.vec_env == "subproc" or (args.vec_env == "auto" and n_envs > 1) else DummyVecEnv
@@ -73,7 +76,7 @@ def build(args: argparse.Namespace, env_id: str, n_envs: int, settings: dict[str
         gamma=gamma,
         buffer_size=warmup + args.rounds * learn + 2 * n_envs,
         learning_starts=warmup,
-        batch_size=args.batch_size,
+        batch_size=batch_size,
         gradient_steps=-1 if n_envs > 1 else 1,
         device=args.device,
         compile=args.compile,
@@ -91,10 +94,12 @@ def build(args: argparse.Namespace, env_id: str, n_envs: int, settings: dict[str
     return model, totals
 
 
-def run(args: argparse.Namespace, env_id: str, n_envs: int, modes: dict[str, dict[str, bool]]) -> dict[str, dict]:
+def run(
+    args: argparse.Namespace, env_id: str, n_envs: int, batch_size: int, modes: dict[str, dict[str, bool]]
+) -> dict[str, dict]:
     """Median seconds per transition (env, train, wall) of each mode over ``args.rounds`` interleaved rounds, after a
     common warm-up (whose env steps per second are returned as ``warm_fps``)."""
-    models = {mode: build(args, env_id, n_envs, settings) for mode, settings in modes.items()}
+    models = {mode: build(args, env_id, n_envs, batch_size, settings) for mode, settings in modes.items()}
     results: dict[str, dict] = {mode: defaultdict(list) for mode in modes}
     for mode, (model, _) in models.items():
         start = time.perf_counter()
@@ -130,19 +135,25 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=1, help="rounds; the modes alternate within each")
     parser.add_argument("--overlap", action="store_true", help="also VSimbaSAC(overlap_env=True), interleaved")
     parser.add_argument("--prefetch", action="store_true", help="also VSimbaSAC(prefetch=True) (with --overlap: both)")
-    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--batch-size", type=int, nargs="+", default=[256], help="one, or one per --env-id")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--compile", action="store_true", help="VSimbaSAC(..., compile=True)")
     parser.add_argument("--storage-device", help="FrameStackReplayBuffer storage_device, e.g. cuda or auto")
     args = parser.parse_args()
+    if len(args.batch_size) == 1:
+        args.batch_size *= len(args.env_id)
+    if len(args.batch_size) != len(args.env_id):
+        parser.error(f"--batch-size: one size or one per --env-id ({len(args.env_id)}), not {len(args.batch_size)}")
+    batch_sizes = dict(zip(args.env_id, args.batch_size, strict=True))
     if args.threads is not None:
         th.set_num_threads(args.threads)
     if args.overlap and args.vec_env == "auto":
         args.vec_env = "subproc"  # the envs must step in worker processes to overlap with the update
-    modes: dict[str, dict[str, bool]] = {"sequential": {}}
+    # overlap_env is given in every mode: its default, "auto", would overlap the sequential modes' SubprocVecEnv too.
+    modes: dict[str, dict[str, bool]] = {"sequential": {"overlap_env": False}}
     if args.prefetch:
-        modes["prefetch"] = {"prefetch": True}
+        modes["prefetch"] = {"overlap_env": False, "prefetch": True}
     if args.overlap:
         modes["overlap"] = {"overlap_env": True}
     if args.overlap and args.prefetch:
@@ -150,8 +161,9 @@ def main() -> None:
 
     gpu = f" ({th.cuda.get_device_name(args.device)})" if th.device(args.device).type == "cuda" else ""
     print(
-        f"device {args.device}{gpu}, {th.get_num_threads()} threads, batch {args.batch_size}, "
-        f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}, load average {os.getloadavg()[0]:.1f}, {args.rounds} rounds of "
+        f"device {args.device}{gpu}, {th.get_num_threads()} threads, batch {', '.join(map(str, args.batch_size))}, "
+        f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}, "
+        f"load average {os.getloadavg()[0]:.1f}, {args.rounds} rounds of "
         f"{args.learn} steps per env"
         + (", compiled" if args.compile else "")
         + (f", frames stored on {args.storage_device}" if args.storage_device else "")
@@ -162,20 +174,21 @@ def main() -> None:
         "E and U: env and update of the sequential mode, the parts' costs.\n"
     )
     print(
-        "| task | envs | mode | warm-up env steps/s | env ms | update ms | other ms | wall ms | wall / (E + U) "
+        "| task | batch | envs | mode | warm-up env steps/s | env ms | update ms | other ms | wall ms | wall / (E + U) "
         "| ideal max(E, U) / (E + U) | wall / max(E, U) | speed-up | h / 1M env steps |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
     for env_id in args.env_id:
         for n_envs in args.n_envs:
-            results = run(args, env_id, n_envs, modes)
+            results = run(args, env_id, n_envs, batch_sizes[env_id], modes)
             env, update = results["sequential"]["env"], results["sequential"]["train"]
             vec = "Subproc" if args.vec_env == "subproc" or (args.vec_env == "auto" and n_envs > 1) else "Dummy"
             for mode, r in results.items():
                 other = r["wall"] - r["env"] - r["train"]
                 hours = r["wall"] * PAPER_ENV_STEPS / ACTION_REPEAT / 3600
                 print(
-                    f"| {env_id.removeprefix('vsimba/')} | {n_envs} ({vec}VecEnv) | {mode} | {r['warm_fps']:.1f} "
+                    f"| {env_id.removeprefix('vsimba/')} | {batch_sizes[env_id]} | {n_envs} ({vec}VecEnv) | {mode} "
+                    f"| {r['warm_fps']:.1f} "
                     f"| {1e3 * r['env']:.1f} | {1e3 * r['train']:.1f} | {1e3 * other:.1f} | {1e3 * r['wall']:.1f} "
                     f"| {r['wall'] / (env + update):.2f} | {max(env, update) / (env + update):.2f} "
                     f"| {r['wall'] / max(env, update):.2f} | {results['sequential']['wall'] / r['wall']:.2f}x "

@@ -7,7 +7,9 @@ transition, sample a batch, update. :class:`PipelineMixin` adds to an off-policy
 - ``overlap_env``: the step is sent to the VecEnv (``step_async``), the update that follows it in SB3's loop runs
   while the env workers simulate and render, then the loop waits for the step (``step_wait``) and goes on as SB3's
   does. An update therefore does not see the transition in flight (nor its effect on reward-scaling statistics);
-  everything else is as in SB3's loop (see :meth:`PipelineMixin.collect_rollouts_overlapped`);
+  everything else is as in SB3's loop (see :meth:`PipelineMixin.collect_rollouts_overlapped`). ``"auto"``
+  (``VSimbaSAC``'s default) overlaps where the envs step in ``SubprocVecEnv`` workers, where it was measured to
+  win (benchmarks/README.md), and runs SB3's loop otherwise;
 - ``prefetch``: while update ``k`` of a ``train()`` call runs, a background thread samples batch ``k + 1`` (on
   CUDA on its own stream, through pinned memory with non-blocking copies). Batches are drawn by the buffer's own
   ``sample`` from NumPy's global RNG in the same order as without prefetching, so the batches, and the run, are
@@ -40,7 +42,7 @@ from stable_baselines3.common.type_aliases import (
     TrainFrequencyUnit,
 )
 from stable_baselines3.common.utils import should_collect_more_steps
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 SelfPipeline = TypeVar("SelfPipeline", bound="PipelineMixin")
 
@@ -53,11 +55,36 @@ class PipelineMixin(OffPolicyAlgorithm):
     saved with the model.
     """
 
-    overlap_env: bool = False
+    overlap_env: bool | str = False
     prefetch: bool = False
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_prefetch_executor"]
+        return [*super()._excluded_save_params(), "_prefetch_executor", "_overlap_reported"]
+
+    def overlaps_env_steps(self) -> bool:
+        """Whether ``learn()`` overlaps the env steps with the updates on the current env: ``overlap_env`` when it
+        is a bool; for ``"auto"``, whether the envs step in ``SubprocVecEnv`` workers (and ``train_freq`` counts
+        steps, which the overlap needs)."""
+        if self.overlap_env != "auto":
+            return bool(self.overlap_env)
+        assert isinstance(self.train_freq, TrainFreq)
+        return (
+            self.env is not None
+            and isinstance(self.env.unwrapped, SubprocVecEnv)
+            and self.train_freq.unit == TrainFrequencyUnit.STEP
+        )
+
+    def _report_overlap(self, overlap: bool) -> None:
+        if self.verbose < 1 or self.overlap_env != "auto" or getattr(self, "_overlap_reported", None) == overlap:
+            return
+        self._overlap_reported = overlap
+        if overlap:
+            print(
+                f"{type(self).__name__}: env steps overlapped with the updates (SubprocVecEnv workers; "
+                "overlap_env=False for SB3's sequential loop)."
+            )
+        else:
+            print(f"{type(self).__name__}: env steps and updates in sequence, as in SB3 (no SubprocVecEnv workers).")
 
     # ----------------------------------------------------------------------------------------------- prefetching
 
@@ -124,7 +151,9 @@ class PipelineMixin(OffPolicyAlgorithm):
     ) -> SelfPipeline:
         """SB3's ``learn``; with ``overlap_env``, the same loop with :meth:`collect_rollouts_overlapped`, which runs
         the updates itself."""
-        if not self.overlap_env:
+        overlap = self.overlaps_env_steps()
+        self._report_overlap(overlap)
+        if not overlap:
             return super().learn(
                 total_timesteps=total_timesteps,
                 callback=callback,

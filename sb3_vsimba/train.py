@@ -168,8 +168,8 @@ class VSimbaExperimentManager(ExperimentManager):
             for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
         :param keep_checkpoints: checkpoints kept
         :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
-        :param overlap_env: ``VSimbaSAC(overlap_env=True)``: env steps overlapped with the updates (with
-            ``--vec-env subproc``; docs/guide/speed.md)
+        :param overlap_env: ``VSimbaSAC(overlap_env=True)``: env steps overlapped with the updates with any VecEnv
+            (``VSimbaSAC``'s default, ``"auto"``, overlaps with ``--vec-env subproc``; docs/guide/speed.md)
         """
         super().__init__(*args, **kwargs)
         if kwargs.get("config") is None:
@@ -450,7 +450,9 @@ def train(argv: Sequence[str] | None = None) -> None:
     ours.add_argument("--keep-checkpoints", type=_int_at_least(1), default=2, help="checkpoints kept")
     ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
     ours.add_argument(
-        "--overlap-env", action="store_true", help="step the envs while the update runs (with --vec-env subproc)"
+        "--overlap-env",
+        action="store_true",
+        help="overlap_env=True: step the envs while the update runs (by default with --vec-env subproc only)",
     )
     options, user_args = ours.parse_known_args(list(sys.argv[1:] if argv is None else argv))
     if "-h" in user_args or "--help" in user_args:

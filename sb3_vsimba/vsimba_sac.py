@@ -107,7 +107,9 @@ class VSimbaSAC(PipelineMixin, SAC):
         unsupported platform) a warning says so and the networks stay eager.
     :param overlap_env: run each update while the VecEnv's workers step (``step_async``, update, ``step_wait``;
         :class:`~sb3_vsimba.pipeline.PipelineMixin`): the update does not see the transition in flight, the rest is
-        SB3's loop. Needs envs that step elsewhere (``SubprocVecEnv``); see docs/guide/speed.md
+        SB3's loop. ``"auto"``: on when the envs step in ``SubprocVecEnv`` workers (decided at each ``learn()``),
+        off for a ``DummyVecEnv``, whose envs step in the main process; ``True`` / ``False`` force it;
+        see docs/guide/speed.md
     :param prefetch: sample the next replay batch of a ``train()`` call in a background thread while the current
         update runs (on CUDA on a side stream); bitwise the same batches. It helps when a call runs several gradient
         steps (``n_envs > 1`` with ``gradient_steps=-1``, or ``train_freq > 1``)
@@ -158,7 +160,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         image_pad: int = 4,
         reward_scaling: bool | str = "auto",
         compile: bool = False,
-        overlap_env: bool = False,
+        overlap_env: bool | str = "auto",
         prefetch: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -170,6 +172,13 @@ class VSimbaSAC(PipelineMixin, SAC):
     ):
         self.image_pad = image_pad
         self.compile = compile
+        if isinstance(overlap_env, (bool, np.bool_)):
+            overlap_env = bool(overlap_env)
+        elif overlap_env != "auto":
+            raise InvalidValueError(
+                f"overlap_env must be 'auto' (overlap where the envs step in SubprocVecEnv workers), True or False, "
+                f"got {overlap_env!r}"
+            )
         self.overlap_env = overlap_env
         self.prefetch = prefetch
         if isinstance(reward_scaling, (bool, np.bool_)):

@@ -14,6 +14,7 @@ from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecFrameStack
 
 from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.errors import InvalidValueError
 
 TINY_POLICY = dict(critic_hidden_dim=32, critic_num_blocks=1, actor_hidden_dim=16, action_embed_dim=16)
 pytestmark = [
@@ -219,6 +220,48 @@ def test_overlap_refuses_episode_rollouts_and_warns_without_workers() -> None:
     model = tiny_model(stacked(), overlap_env=True)
     with pytest.warns(UserWarning, match="DummyVecEnv: its envs step inside step_wait"):
         model.learn(2)
+
+
+@pytest.mark.parametrize(
+    ("subproc", "train_freq", "expected"),
+    [(True, (1, "step"), True), (False, (1, "step"), False), (True, (1, "episode"), False)],
+    ids=["subproc-workers", "dummy-vec-env", "episode-rollouts"],
+)
+def test_auto_overlaps_where_the_envs_step_in_workers(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, subproc: bool, train_freq: tuple, expected: bool
+) -> None:
+    """The default, overlap_env="auto", takes the overlapped loop exactly when the envs step in SubprocVecEnv workers
+    and the rollouts count steps; otherwise SB3's own loop (no warning, no error), and says which once."""
+    overlapped_rollouts = []
+    original = VSimbaSAC.collect_rollouts_overlapped
+
+    def counted(self: VSimbaSAC, *args: Any, **kwargs: Any) -> Any:
+        overlapped_rollouts.append(self.num_timesteps)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(VSimbaSAC, "collect_rollouts_overlapped", counted)
+    env = stacked(1, subproc)
+    model = tiny_model(env, train_freq=train_freq, verbose=1)
+    assert model.overlap_env == "auto"
+    assert model.overlaps_env_steps() is expected
+    model.learn(20)
+    model.learn(5, reset_num_timesteps=False)
+    env.close()
+    assert bool(overlapped_rollouts) is expected
+    said = capsys.readouterr().out
+    phrase = "env steps overlapped with the updates" if expected else "env steps and updates in sequence"
+    assert said.count(phrase) == 1
+
+
+def test_auto_on_a_dummy_vec_env_is_sb3s_loop_bitwise(one_torch_thread: None) -> None:
+    auto, sequential = (tiny_model(stacked(), **kwargs).learn(30) for kwargs in ({}, {"overlap_env": False}))
+    assert_same_parameters(auto, sequential)
+
+
+@pytest.mark.parametrize("value", [1, "yes", None])
+def test_overlap_env_accepts_only_auto_or_a_bool(value: Any) -> None:
+    with pytest.raises(InvalidValueError, match="overlap_env must be 'auto'"):
+        tiny_model(stacked(), overlap_env=value)
 
 
 def test_overlap_and_prefetch_are_saved(tmp_path: Any) -> None:

@@ -172,23 +172,13 @@ class VSimbaSAC(PipelineMixin, SAC):
     ):
         self.image_pad = image_pad
         self.compile = compile
-        if isinstance(overlap_env, (bool, np.bool_)):
-            overlap_env = bool(overlap_env)
-        elif overlap_env != "auto":
-            raise InvalidValueError(
-                f"overlap_env must be 'auto' (overlap where the envs step in SubprocVecEnv workers), True or False, "
-                f"got {overlap_env!r}"
-            )
-        self.overlap_env = overlap_env
+        self.overlap_env = _auto_or_bool(
+            "overlap_env", overlap_env, "overlap where the envs step in SubprocVecEnv workers"
+        )
         self.prefetch = prefetch
-        if isinstance(reward_scaling, (bool, np.bool_)):
-            reward_scaling = bool(reward_scaling)
-        elif reward_scaling != "auto":
-            raise InvalidValueError(
-                f"reward_scaling must be 'auto' (scale unless the env already normalises rewards), True or False, "
-                f"got {reward_scaling!r}"
-            )
-        self.reward_scaling: bool | str = reward_scaling
+        self.reward_scaling = _auto_or_bool(
+            "reward_scaling", reward_scaling, "scale unless the env already normalises rewards"
+        )
         self.reward_scaler: RewardScaler | None = None
         self._target_clip_window = (0.0, 0)
         self._target_clip_warned = False
@@ -678,3 +668,17 @@ class VSimbaSAC(PipelineMixin, SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+
+def _auto_or_bool(name: str, value: Any, auto_means: str) -> bool | str:
+    """``value`` as ``"auto"`` or a Python bool (NumPy bools too); anything else, ``1`` included, is refused.
+
+    :param name: The keyword, for the message
+    :param value: What was passed
+    :param auto_means: What ``"auto"`` does, for the message
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, str) and value == "auto":
+        return value
+    raise InvalidValueError(f"{name} must be 'auto' ({auto_means}), True or False, got {value!r}")

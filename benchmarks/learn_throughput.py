@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_vsimba import VSimbaSAC, make_vsimba_env
@@ -84,6 +85,7 @@ def build(
         seed=0,
         **settings,
     )
+    model.set_logger(Logger(folder=None, output_formats=[]))  # else each learn() leaves an SB3-<date> temp folder
     device = th.device(args.device)
     sync = device if device.type == "cuda" else None
     totals: dict[str, float] = defaultdict(float)

@@ -8,6 +8,12 @@ The subclasses also derive from the builtin type that the raising function docum
 and ``except FileNotFoundError`` keep working for Python callers.
 """
 
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
 
 class UsageError(Exception):
     """A mistake in the command line or the configuration: the message names the problem and the fix."""
@@ -23,3 +29,20 @@ class InputNotFoundError(UsageError, FileNotFoundError):
 
 class MissingExtraError(UsageError, ImportError):
     """An optional dependency of what was asked for is not installed: the message names the sb3-vsimba extra."""
+
+
+def check_auto_or_bool(name: str, value: Any, auto_means: str) -> bool | str:
+    """
+    ``value`` as ``"auto"`` or a Python bool (NumPy bools too); anything else, ``1`` included, is refused.
+
+    :param name: The keyword, for the message
+    :param value: What was passed
+    :param auto_means: What ``"auto"`` does, for the message
+    :return: ``"auto"``, ``True`` or ``False``
+    :raises InvalidValueError: for any other value
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, str) and value == "auto":
+        return value
+    raise InvalidValueError(f"{name} must be 'auto' ({auto_means}), True or False, got {value!r}")

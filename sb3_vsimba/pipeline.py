@@ -25,7 +25,7 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -43,8 +43,14 @@ from stable_baselines3.common.type_aliases import (
 )
 from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+
+from sb3_vsimba.errors import InvalidValueError, check_auto_or_bool
 
 SelfPipeline = TypeVar("SelfPipeline", bound="PipelineMixin")
+
+#: What ``overlap_env="auto"`` does, as error messages say it.
+AUTO_OVERLAP = "overlap where the envs step in SubprocVecEnv workers"
 
 
 class PipelineMixin(OffPolicyAlgorithm):
@@ -55,36 +61,51 @@ class PipelineMixin(OffPolicyAlgorithm):
     saved with the model.
     """
 
-    overlap_env: bool | str = False
+    overlap_env: bool | Literal["auto"] = False
     prefetch: bool = False
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_prefetch_executor", "_overlap_reported"]
 
     def overlaps_env_steps(self) -> bool:
-        """Whether ``learn()`` overlaps the env steps with the updates on the current env: ``overlap_env`` when it
-        is a bool; for ``"auto"``, whether the envs step in ``SubprocVecEnv`` workers (and ``train_freq`` counts
-        steps, which the overlap needs)."""
-        if self.overlap_env != "auto":
-            return bool(self.overlap_env)
-        assert isinstance(self.train_freq, TrainFreq)
-        return (
-            self.env is not None
-            and isinstance(self.env.unwrapped, SubprocVecEnv)
-            and self.train_freq.unit == TrainFrequencyUnit.STEP
-        )
+        """
+        Whether ``learn()`` overlaps the env steps with the updates on the current env.
 
-    def _report_overlap(self, overlap: bool) -> None:
-        if self.verbose < 1 or self.overlap_env != "auto" or getattr(self, "_overlap_reported", None) == overlap:
+        ``overlap_env=True`` / ``False`` decide alone. ``"auto"`` overlaps when the envs step in ``SubprocVecEnv``
+        workers (``env.unwrapped``), ``train_freq`` counts steps (the overlap needs to know in advance which step
+        ends a rollout) and the replay buffer is not a ``HerReplayBuffer`` (which calls the envs while sampling,
+        when the overlapped update would find them busy with the step in flight).
+
+        :return: ``True`` for the overlapped loop, ``False`` for SB3's
+        """
+        return self._overlap_decision()[0]
+
+    def _overlap_decision(self) -> tuple[bool, str]:
+        # Checked here too: load(path, overlap_env=...) sets attributes without __init__.
+        setting = check_auto_or_bool("overlap_env", self.overlap_env, AUTO_OVERLAP)
+        if setting != "auto":
+            return bool(setting), f"overlap_env={setting}"
+        assert isinstance(self.train_freq, TrainFreq)
+        if self.env is None or not isinstance(self.env.unwrapped, SubprocVecEnv):
+            return False, "no SubprocVecEnv workers"
+        if self.train_freq.unit != TrainFrequencyUnit.STEP:
+            return False, "train_freq counts episodes"
+        if isinstance(self.replay_buffer, HerReplayBuffer):
+            return False, "HerReplayBuffer samples through the envs"
+        return True, "SubprocVecEnv workers"
+
+    def _report_overlap(self, overlap: bool, reason: str) -> None:
+        said = (overlap, reason)
+        if self.verbose < 1 or self.overlap_env != "auto" or getattr(self, "_overlap_reported", None) == said:
             return
-        self._overlap_reported = overlap
+        self._overlap_reported = said
         if overlap:
             print(
-                f"{type(self).__name__}: env steps overlapped with the updates (SubprocVecEnv workers; "
-                "overlap_env=False for SB3's sequential loop)."
+                f"{type(self).__name__}: env steps overlapped with the updates ({reason}; overlap_env=False for "
+                "SB3's sequential loop)."
             )
         else:
-            print(f"{type(self).__name__}: env steps and updates in sequence, as in SB3 (no SubprocVecEnv workers).")
+            print(f"{type(self).__name__}: env steps and updates in sequence, as in SB3 ({reason}).")
 
     # ----------------------------------------------------------------------------------------------- prefetching
 
@@ -151,8 +172,9 @@ class PipelineMixin(OffPolicyAlgorithm):
     ) -> SelfPipeline:
         """SB3's ``learn``; with ``overlap_env``, the same loop with :meth:`collect_rollouts_overlapped`, which runs
         the updates itself."""
-        overlap = self.overlaps_env_steps()
-        self._report_overlap(overlap)
+        overlap, reason = self._overlap_decision()
+        if self.env is not None:
+            self._report_overlap(overlap, reason)
         if not overlap:
             return super().learn(
                 total_timesteps=total_timesteps,
@@ -164,10 +186,16 @@ class PipelineMixin(OffPolicyAlgorithm):
             )
         assert isinstance(self.train_freq, TrainFreq)
         if self.train_freq.unit != TrainFrequencyUnit.STEP:
-            raise ValueError(
+            raise InvalidValueError(
                 f"overlap_env=True needs train_freq counted in steps, got {self.train_freq}: the update runs while "
                 "the step that ends the rollout is in flight, which is only known in advance for steps. Use "
                 "train_freq=(n, 'step') or overlap_env=False."
+            )
+        if isinstance(self.replay_buffer, HerReplayBuffer):
+            raise InvalidValueError(
+                "overlap_env=True cannot run with a HerReplayBuffer: it calls the envs (compute_reward) while "
+                "sampling, and during the overlapped update they are busy with the step in flight. Use "
+                "overlap_env=False or 'auto'."
             )
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
@@ -261,7 +289,11 @@ class PipelineMixin(OffPolicyAlgorithm):
             update_pending = num_collected_steps == train_freq.frequency
             records = None
             if update_pending and replay_buffer.size() > 0:
-                records = self._update_after_step(env.num_envs, num_collected_steps, defer_records=True)
+                try:
+                    records = self._update_after_step(env.num_envs, num_collected_steps, defer_records=True)
+                except BaseException:
+                    self._finish_step_in_flight(env, replay_buffer, buffer_actions)
+                    raise
                 update_pending = False
             new_obs, rewards, dones, infos = env.step_wait()
 
@@ -290,6 +322,25 @@ class PipelineMixin(OffPolicyAlgorithm):
                 _replay_records(self.logger, records)
         callback.on_rollout_end()
         return RolloutReturn(num_collected_steps * env.num_envs, num_collected_episodes, continue_training)
+
+    def _finish_step_in_flight(self, env: VecEnv, replay_buffer: ReplayBuffer, buffer_actions: Any) -> None:
+        """After the overlapped update raised (an error, a NaN guard, Ctrl-C): receive the step sent before it and
+        store its transition, as SB3's loop has before its update. Otherwise the VecEnv stays waiting (its
+        ``close()`` would wait for workers that may be gone) and a later ``learn()`` would take this step's result
+        for the next step's, pairing every action with the previous step's outcome. Workers that died with the
+        interrupt (Ctrl-C reaches the whole process group) have no result to give: the VecEnv is then closed, as
+        its own ``close()`` would fail on their pipes (and rl-zoo, which only tolerates ``EOFError`` there, would
+        not save the interrupted model)."""
+        try:
+            new_obs, rewards, dones, infos = env.step_wait()
+        except Exception:
+            workers = env.unwrapped
+            if isinstance(workers, SubprocVecEnv):
+                _close_dead_workers(workers)
+            return
+        self.num_timesteps += env.num_envs
+        self._update_info_buffer(infos, dones)
+        self._store_transition(replay_buffer, buffer_actions, new_obs, rewards, dones, infos)  # type: ignore[arg-type]
 
     def _update_after_step(
         self, in_flight: int, num_collected_steps: int, defer_records: bool = False
@@ -351,6 +402,18 @@ class PipelineMixin(OffPolicyAlgorithm):
 
 
 _Records = tuple[dict[str, Any], dict[str, int], dict[str, tuple[str, ...]]]
+
+
+def _close_dead_workers(workers: SubprocVecEnv) -> None:
+    """``SubprocVecEnv.close`` for workers of which some are gone: no result is awaited and nothing is sent."""
+    for process in workers.processes:
+        if process.is_alive():
+            process.terminate()
+        process.join()
+    for remote in workers.remotes:
+        remote.close()
+    workers.waiting = False
+    workers.closed = True
 
 
 def _replay_records(logger: Logger, records: _Records) -> None:

@@ -159,7 +159,7 @@ class VSimbaExperimentManager(ExperimentManager):
         checkpoint_freq: int | None = None,
         keep_checkpoints: int = 2,
         resume: str | None = None,
-        overlap_env: bool = False,
+        overlap_env: bool | None = None,
         **kwargs: Any,
     ) -> None:
         """rl-zoo3's arguments, plus:
@@ -168,8 +168,8 @@ class VSimbaExperimentManager(ExperimentManager):
             for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
         :param keep_checkpoints: checkpoints kept
         :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
-        :param overlap_env: ``VSimbaSAC(overlap_env=True)``: env steps overlapped with the updates with any VecEnv
-            (``VSimbaSAC``'s default, ``"auto"``, overlaps with ``--vec-env subproc``; docs/guide/speed.md)
+        :param overlap_env: ``VSimbaSAC(overlap_env=...)`` forced on or off; ``None``: ``VSimbaSAC``'s default,
+            ``"auto"``, which overlaps with ``--vec-env subproc`` (docs/guide/speed.md)
         """
         super().__init__(*args, **kwargs)
         if kwargs.get("config") is None:
@@ -223,10 +223,11 @@ class VSimbaExperimentManager(ExperimentManager):
         if explicit_scaling and not reward_scaling and self.algo == ALGO:
             # Table 1 (g): no scaling at all, neither the env's VecReturnScaling nor VSimbaSAC's own default one.
             hyperparams["reward_scaling"] = False
-        if self.overlap_env:
+        if self.overlap_env is not None:
             if self.algo != ALGO:
-                raise InvalidValueError(f"--overlap-env is an option of {ALGO} (VSimbaSAC), not of {self.algo}")
-            hyperparams["overlap_env"] = True
+                flag = "--overlap-env" if self.overlap_env else "--no-overlap-env"
+                raise InvalidValueError(f"{flag} is an option of {ALGO} (VSimbaSAC), not of {self.algo}")
+            hyperparams["overlap_env"] = self.overlap_env
         if reward_scaling and not self.is_vsimba_env:
             if self.algo != ALGO:
                 raise InvalidValueError(
@@ -451,8 +452,9 @@ def train(argv: Sequence[str] | None = None) -> None:
     ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
     ours.add_argument(
         "--overlap-env",
-        action="store_true",
-        help="overlap_env=True: step the envs while the update runs (by default with --vec-env subproc only)",
+        action=argparse.BooleanOptionalAction,
+        help="step the envs while the update runs (VSimbaSAC's overlap_env=True), or never (--no-overlap-env); "
+        "default: with --vec-env subproc",
     )
     options, user_args = ours.parse_known_args(list(sys.argv[1:] if argv is None else argv))
     if "-h" in user_args or "--help" in user_args:

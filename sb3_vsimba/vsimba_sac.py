@@ -4,7 +4,7 @@ docs/recipe.md, Who trains what, Losses, Optimiser, Augmentation, n-step returns
 from __future__ import annotations
 
 import warnings
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
@@ -23,8 +23,8 @@ from sb3_vsimba.augmentations import random_shift
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
 from sb3_vsimba.buffers import FrameStackReplayBuffer, MemoryEfficientNStepReplayBuffer
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target, edge_mass
-from sb3_vsimba.errors import InvalidValueError
-from sb3_vsimba.pipeline import PipelineMixin
+from sb3_vsimba.errors import InvalidValueError, check_auto_or_bool
+from sb3_vsimba.pipeline import AUTO_OVERLAP, PipelineMixin
 from sb3_vsimba.policies import (
     CnnPolicy,
     MlpPolicy,
@@ -160,7 +160,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         image_pad: int = 4,
         reward_scaling: bool | str = "auto",
         compile: bool = False,
-        overlap_env: bool | str = "auto",
+        overlap_env: bool | Literal["auto"] = "auto",
         prefetch: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -172,11 +172,9 @@ class VSimbaSAC(PipelineMixin, SAC):
     ):
         self.image_pad = image_pad
         self.compile = compile
-        self.overlap_env = _auto_or_bool(
-            "overlap_env", overlap_env, "overlap where the envs step in SubprocVecEnv workers"
-        )
+        self.overlap_env = check_auto_or_bool("overlap_env", overlap_env, AUTO_OVERLAP)
         self.prefetch = prefetch
-        self.reward_scaling = _auto_or_bool(
+        self.reward_scaling = check_auto_or_bool(
             "reward_scaling", reward_scaling, "scale unless the env already normalises rewards"
         )
         self.reward_scaler: RewardScaler | None = None
@@ -668,17 +666,3 @@ class VSimbaSAC(PipelineMixin, SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-
-def _auto_or_bool(name: str, value: Any, auto_means: str) -> bool | str:
-    """``value`` as ``"auto"`` or a Python bool (NumPy bools too); anything else, ``1`` included, is refused.
-
-    :param name: The keyword, for the message
-    :param value: What was passed
-    :param auto_means: What ``"auto"`` does, for the message
-    """
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, str) and value == "auto":
-        return value
-    raise InvalidValueError(f"{name} must be 'auto' ({auto_means}), True or False, got {value!r}")

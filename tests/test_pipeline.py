@@ -3,13 +3,18 @@ sequential loop and the plain sampler."""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from helpers import RandomImageEnv
+from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecFrameStack
 
@@ -17,6 +22,7 @@ from sb3_vsimba import VSimbaSAC
 from sb3_vsimba.errors import InvalidValueError
 
 TINY_POLICY = dict(critic_hidden_dim=32, critic_num_blocks=1, actor_hidden_dim=16, action_embed_dim=16)
+TINY_MLP = dict(critic_hidden_dim=16, critic_num_blocks=1, actor_hidden_dim=16)
 pytestmark = [
     pytest.mark.filterwarnings("ignore:overlap_env=True with a DummyVecEnv"),
     pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short"),
@@ -223,12 +229,21 @@ def test_overlap_refuses_episode_rollouts_and_warns_without_workers() -> None:
 
 
 @pytest.mark.parametrize(
-    ("subproc", "train_freq", "expected"),
-    [(True, (1, "step"), True), (False, (1, "step"), False), (True, (1, "episode"), False)],
+    ("subproc", "train_freq", "expected", "reason"),
+    [
+        (True, (1, "step"), True, "(SubprocVecEnv workers;"),
+        (False, (1, "step"), False, "(no SubprocVecEnv workers)"),
+        (True, (1, "episode"), False, "(train_freq counts episodes)"),
+    ],
     ids=["subproc-workers", "dummy-vec-env", "episode-rollouts"],
 )
 def test_auto_overlaps_where_the_envs_step_in_workers(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, subproc: bool, train_freq: tuple, expected: bool
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+    subproc: bool,
+    train_freq: tuple,
+    expected: bool,
+    reason: str,
 ) -> None:
     """The default, overlap_env="auto", takes the overlapped loop exactly when the envs step in SubprocVecEnv workers
     and the rollouts count steps; otherwise SB3's own loop (no warning, no error), and says which once."""
@@ -250,12 +265,120 @@ def test_auto_overlaps_where_the_envs_step_in_workers(
     assert bool(overlapped_rollouts) is expected
     said = capsys.readouterr().out
     phrase = "env steps overlapped with the updates" if expected else "env steps and updates in sequence"
-    assert said.count(phrase) == 1
+    assert said.count(phrase) == 1 and reason in said
 
 
-def test_auto_on_a_dummy_vec_env_is_sb3s_loop_bitwise(one_torch_thread: None) -> None:
+class PairingEnv(gym.Env):
+    """Reward = the action received, so that each stored transition shows whether its reward is its action's."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.full(2, action[0], np.float32), float(action[0]), False, False, {}
+
+
+class FailingUpdate(Exception):
+    pass
+
+
+def test_an_exception_in_the_overlapped_update_leaves_env_and_model_in_step(one_torch_thread: None) -> None:
+    """The update raises while a step is in flight (an error, a NaN guard, Ctrl-C): the step is received and
+    stored, the VecEnv is not left waiting, and a later learn() pairs each action with its own result."""
+    env = SubprocVecEnv([PairingEnv], start_method="fork")
+    model = VSimbaSAC("MlpPolicy", env, policy_kwargs=TINY_MLP, learning_starts=5, batch_size=4, seed=0)
+    assert model.overlaps_env_steps()
+    train, calls = model.train, []
+
+    def failing_train(*args: Any, **kwargs: Any) -> None:
+        calls.append(model.num_timesteps)
+        if len(calls) == 3:
+            raise FailingUpdate
+        train(*args, **kwargs)
+
+    model.train = failing_train  # type: ignore[method-assign]
+    with pytest.raises(FailingUpdate):
+        model.learn(20)
+    assert not env.waiting and model.num_timesteps == 8 and model.replay_buffer.size() == 8
+    model.train = train  # type: ignore[method-assign]
+    model.learn(10, reset_num_timesteps=False)
+    buffer = model.replay_buffer
+    n = buffer.size()
+    assert n == 18
+    np.testing.assert_array_equal(buffer.rewards[:n, 0], buffer.actions[:n, 0, 0])
+    np.testing.assert_array_equal(buffer.next_observations[:n, 0, 0], buffer.actions[:n, 0, 0])
+    env.close()
+
+
+class SlowPairingEnv(PairingEnv):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        time.sleep(0.05)
+        return super().step(action)
+
+
+def test_workers_killed_with_an_interrupt_in_the_overlapped_update_leave_a_closable_env() -> None:
+    """Ctrl-C reaches the worker processes too: the step in flight has no result; the VecEnv is closed, and a later
+    close() (rl-zoo's, before it saves the interrupted model) does not fail on the dead workers' pipes."""
+    env = SubprocVecEnv([SlowPairingEnv], start_method="fork")
+    model = VSimbaSAC("MlpPolicy", env, policy_kwargs=TINY_MLP, learning_starts=5, batch_size=4, seed=0)
+    train = model.train
+
+    def interrupted_train(*args: Any, **kwargs: Any) -> None:
+        if model.num_timesteps >= 8:
+            env.processes[0].kill()  # in the middle of its 50 ms step
+            env.processes[0].join()
+            raise KeyboardInterrupt
+        train(*args, **kwargs)
+
+    model.train = interrupted_train  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(20)
+    assert env.closed and not env.waiting
+    env.close()
+
+
+def test_auto_and_her_sample_through_the_envs_without_overlap() -> None:
+    """HerReplayBuffer calls the envs (compute_reward) while sampling: "auto" runs SB3's loop, True is refused."""
+
+    def bits() -> gym.Env:
+        return BitFlippingEnv(n_bits=4, continuous=True, max_steps=4)
+
+    env = SubprocVecEnv([bits, bits], start_method="fork")
+    kwargs = dict(replay_buffer_class=HerReplayBuffer, learning_starts=20, batch_size=8, buffer_size=200, seed=0)
+    model = VSimbaSAC("MultiInputPolicy", env, policy_kwargs=TINY_MLP, **kwargs)
+    assert not model.overlaps_env_steps()
+    model.learn(40)
+    model = VSimbaSAC("MultiInputPolicy", env, policy_kwargs=TINY_MLP, overlap_env=True, **kwargs)
+    with pytest.raises(InvalidValueError, match="HerReplayBuffer"):
+        model.learn(40)
+    env.close()
+
+
+def test_auto_is_saved_and_decided_again_for_each_env(tmp_path: Any) -> None:
+    """ "auto" is what is saved, not the decision: set_env and load(env=...) decide again from the new env, and a
+    value given to load() is checked as the constructor checks it."""
+    workers = stacked(1, subproc=True)
+    model = tiny_model(stacked())
+    assert not model.overlaps_env_steps()
+    model.set_env(workers)
+    assert model.overlaps_env_steps()
+    model.save(tmp_path / "model")
+    assert VSimbaSAC.load(tmp_path / "model", env=workers).overlaps_env_steps()
+    loaded = VSimbaSAC.load(tmp_path / "model", env=stacked())
+    assert loaded.overlap_env == "auto" and not loaded.overlaps_env_steps()
+    with pytest.raises(InvalidValueError, match="overlap_env must be 'auto'"):
+        VSimbaSAC.load(tmp_path / "model", env=workers, overlap_env="yes").overlaps_env_steps()
+    workers.close()
+
+
+def test_auto_on_a_dummy_vec_env_is_sb3s_loop_bitwise(one_torch_thread: None, capsys: pytest.CaptureFixture) -> None:
     auto, sequential = (tiny_model(stacked(), **kwargs).learn(30) for kwargs in ({}, {"overlap_env": False}))
     assert_same_parameters(auto, sequential)
+    assert "in sequence" not in capsys.readouterr().out  # verbose=0 says nothing
 
 
 @pytest.mark.parametrize("value", [1, "yes", None])
@@ -333,12 +456,13 @@ def test_kill_and_resume_stays_exact_with_overlap(
     assert overlapped_learns == [True, True, True]
 
 
-def test_train_cli_flag_turns_overlap_on(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Any, one_torch_thread: None
+@pytest.mark.parametrize(("flag", "expected"), [("--overlap-env", True), ("--no-overlap-env", False), (None, "auto")])
+def test_train_cli_flags_force_overlap_on_or_off(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Any, one_torch_thread: None, flag: str | None, expected: Any
 ) -> None:
     import test_cli
 
-    argv = ["--env", test_cli.ENV_ID, "-f", str(tmp_path), "--eval-freq", "-1", "-n", "10", "--overlap-env"]
-    _, model = test_cli.build(monkeypatch, [*argv, "--hyperparams", "buffer_size:100"])
-    assert model.overlap_env and not model.prefetch
+    argv = ["--env", test_cli.ENV_ID, "-f", str(tmp_path), "--eval-freq", "-1", "-n", "10"]
+    _, model = test_cli.build(monkeypatch, [*argv, *([flag] if flag else []), "--hyperparams", "buffer_size:100"])
+    assert model.overlap_env == expected and type(model.overlap_env) is type(expected) and not model.prefetch
     model.env.close()

@@ -107,9 +107,10 @@ class VSimbaSAC(PipelineMixin, SAC):
         unsupported platform) a warning says so and the networks stay eager.
     :param overlap_env: run each update while the VecEnv's workers step (``step_async``, update, ``step_wait``;
         :class:`~sb3_vsimba.pipeline.PipelineMixin`): the update does not see the transition in flight, the rest is
-        SB3's loop. ``"auto"``: on when the envs step in ``SubprocVecEnv`` workers (decided at each ``learn()``),
-        off for a ``DummyVecEnv``, whose envs step in the main process; ``True`` / ``False`` force it;
-        see docs/guide/speed.md
+        SB3's loop. ``"auto"``: on when the envs step in ``SubprocVecEnv`` workers, decided at each ``learn()``
+        (off for a ``DummyVecEnv``, whose envs step in the main process, for rollouts counted in episodes and for a
+        ``HerReplayBuffer``: :meth:`~sb3_vsimba.pipeline.PipelineMixin.overlaps_env_steps`); ``True`` / ``False``
+        force it; see docs/guide/speed.md
     :param prefetch: sample the next replay batch of a ``train()`` call in a background thread while the current
         update runs (on CUDA on a side stream); bitwise the same batches. It helps when a call runs several gradient
         steps (``n_envs > 1`` with ``gradient_steps=-1``, or ``train_freq > 1``)

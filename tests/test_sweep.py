@@ -225,17 +225,8 @@ def test_failed_run_shows_its_error_and_last_log_lines(tmp_path, ray_tmpdir, cap
 
 def test_sweep_end_to_end_and_rerun_starts_nothing(tmp_path, ray_tmpdir, capsys):
     storage = tmp_path / "sweep"
-    result = run_sweep(
-        TASKS[:1],
-        ["0"],
-        ["vsimba", "no-ln"],
-        storage,
-        n_timesteps=160,
-        hyperparams=TINY[5:],
-        env_kwargs=TINY[1:4],
-        train_options=EVAL,
-        status_interval=5,
-    )
+    command = dict(n_timesteps=160, hyperparams=TINY[5:], env_kwargs=TINY[1:4], train_options=EVAL)
+    result = run_sweep(TASKS[:1], ["0"], ["vsimba", "no-ln"], storage, **command, status_interval=5)
     assert sorted(result.started) == sorted(run.key for run in result.runs) and len(result.runs) == 2
     assert [status.state for status in result.statuses] == ["done", "done"]
     for run in result.runs:
@@ -255,16 +246,7 @@ def test_sweep_end_to_end_and_rerun_starts_nothing(tmp_path, ray_tmpdir, capsys)
 
     # The same command again: every run has finished, nothing starts (not even Ray).
     capsys.readouterr()
-    again = run_sweep(
-        TASKS[:1],
-        ["0"],
-        ["vsimba", "no-ln"],
-        storage,
-        n_timesteps=160,
-        hyperparams=TINY[5:],
-        env_kwargs=TINY[1:4],
-        train_options=EVAL,
-    )
+    again = run_sweep(TASKS[:1], ["0"], ["vsimba", "no-ln"], storage, **command)
     assert again.started == [] and "2 of 2 runs have finished already" in capsys.readouterr().out
     assert [status.state for status in sweep_status(storage)] == ["done", "done"]
     # Another configuration in the same storage is refused instead of mixing results.

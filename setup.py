@@ -10,5 +10,6 @@ from setuptools import find_packages, setup
 setup(
     packages=[*find_packages(include=["sb3_vsimba", "sb3_vsimba.*"]), "sb3_vsimba.zoo_hyperparams"],
     package_dir={"sb3_vsimba.zoo_hyperparams": "zoo_hyperparams"},
-    package_data={"sb3_vsimba.zoo_hyperparams": ["*.yml"]},
+    # The paper's published numbers that `sb3-vsimba report` compares with (sb3_vsimba.report).
+    package_data={"sb3_vsimba.zoo_hyperparams": ["*.yml"], "sb3_vsimba": ["data/*.yaml"]},
 )

@@ -24,6 +24,8 @@ from sb3_vsimba.version import __version__
 
 ROOT = Path(__file__).resolve().parent.parent
 YAML_FILES = sorted(path.name for path in (ROOT / "zoo_hyperparams").glob("*.yml"))
+#: The paper's numbers that `sb3-vsimba report` reads: package data, in the sdist and the wheel.
+PAPER_RESULTS = "sb3_vsimba/data/paper_results.yaml"
 ENV_ID = "vsimba/dmc-cartpole-balance-v0"
 RUN_NAME = "vsimba-dmc-cartpole-balance-v0"
 #: What a build from a fresh clone does not see: .gitignore's entries and caches.
@@ -89,12 +91,14 @@ def test_sdist_and_wheel_hold_the_yaml_and_every_module(dist):
         for name in YAML_FILES:
             member = sdist.extractfile(f"{prefix}/zoo_hyperparams/{name}")
             assert member.read() == (ROOT / "zoo_hyperparams" / name).read_bytes(), name
+        assert sdist.extractfile(f"{prefix}/{PAPER_RESULTS}").read() == (ROOT / PAPER_RESULTS).read_bytes()
     with zipfile.ZipFile(dist["wheel"]) as wheel:
         for name in YAML_FILES:
             assert wheel.read(f"sb3_vsimba/zoo_hyperparams/{name}") == (ROOT / "zoo_hyperparams" / name).read_bytes()
         # Every module of the source tree (a subpackage missing from setup.py's list, or without __init__.py, is not).
         modules = {name for name in wheel.namelist() if name.endswith(".py")}
         assert modules == {str(path.relative_to(ROOT)) for path in (ROOT / "sb3_vsimba").rglob("*.py")}
+        assert wheel.read(PAPER_RESULTS) == (ROOT / PAPER_RESULTS).read_bytes()
         metadata = email.message_from_bytes(wheel.read(f"{prefix}.dist-info/METADATA"))
         entry_points = wheel.read(f"{prefix}.dist-info/entry_points.txt").decode()
     # One version, from sb3_vsimba/version.py, with its CHANGELOG entry.

@@ -1,4 +1,4 @@
-"""Replay memory that keeps each frame of frame-stacked observations once (docs/recipe.md, Replay memory; issue 3).
+"""Replay memory that keeps each frame of frame-stacked observations once (docs/recipe.md, Replay memory).
 
 SB3's ``ReplayBuffer`` stores every stacked observation twice (``obs`` and ``next_obs``): 500k transitions
 of ``(9, 84, 84)`` uint8 take 63.5 GB, and its ``optimize_memory_usage`` cannot be combined with timeout
@@ -10,6 +10,7 @@ at sample time.
 import copy
 import logging
 import math
+import os
 import warnings
 from collections import deque
 from collections.abc import Iterator
@@ -24,6 +25,8 @@ from stable_baselines3.common.preprocessing import is_image_space, is_image_spac
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_vsimba.errors import InvalidValueError
+
 Storage = np.ndarray | th.Tensor
 
 logger = logging.getLogger(__name__)
@@ -32,6 +35,10 @@ logger = logging.getLogger(__name__)
 #: the networks, activations and batches): the larger of these bytes and this fraction of the device's memory.
 AUTO_MARGIN_BYTES = 2 * 1024**3
 AUTO_MARGIN_FRACTION = 0.1
+#: The share of the GPU that the process may use, in (0, 1]: ``sb3-vsimba sweep`` sets it for runs with a fractional
+#: ``--gpus-per-run``. ``storage_device="auto"`` then plans for that share of the GPU's memory: runs that start
+#: together each see the whole GPU free, and would each put their frames there.
+GPU_SHARE_ENV = "SB3_VSIMBA_GPU_SHARE"
 #: Size of the host chunks in which a device-stored frame store is copied into a pickle.
 PICKLE_CHUNK_BYTES = 64 * 1024**2
 
@@ -212,7 +219,9 @@ class FramesToPickle:
 def auto_storage_device(device: th.device, frames_bytes: int) -> th.device | None:
     """What ``storage_device="auto"`` picks: ``device`` if it is a CUDA device and ``frames_bytes`` fit in its free
     memory with the margin of :data:`AUTO_MARGIN_BYTES` / :data:`AUTO_MARGIN_FRACTION`, else ``None`` (host NumPy
-    storage). The choice is logged (``logging`` at INFO level, logger ``sb3_vsimba.buffers``) with the sizes.
+    storage). With :data:`GPU_SHARE_ENV` set (a run of a sweep with a fractional ``--gpus-per-run``), the frames
+    and the margin must fit in that share of the device's memory as well as in its free memory. The choice is
+    logged (``logging`` at INFO level, logger ``sb3_vsimba.buffers``) with the sizes.
 
     :param device: The device batches are sampled for
     :param frames_bytes: Bytes of the frame store at full capacity
@@ -228,18 +237,38 @@ def auto_storage_device(device: th.device, frames_bytes: int) -> th.device | Non
         )
         return None
     free, total = th.cuda.mem_get_info(device)
-    margin = max(AUTO_MARGIN_BYTES, int(AUTO_MARGIN_FRACTION * total))
-    fits = frames_bytes + margin <= free
+    share = _gpu_share()
+    budget = total if share is None else int(share * total)
+    margin = max(AUTO_MARGIN_BYTES, int(AUTO_MARGIN_FRACTION * budget))
+    fits = frames_bytes + margin <= min(free, budget)
     logger.info(
         "FrameStackReplayBuffer(storage_device='auto'): the frames (%.2f GB at full capacity) go to %s: %.2f GB of "
-        "%s are free, %.2f GB are kept free beside the frames.",
+        "%s are free%s, %.2f GB are kept free beside the frames.",
         frames_bytes / 1e9,
         device if fits else "host memory",
         free / 1e9,
         device,
+        "" if share is None else f", this run's share ({GPU_SHARE_ENV}={share:g}) is {budget / 1e9:.2f} GB",
         margin / 1e9,
     )
     return device if fits else None
+
+
+def _gpu_share() -> float | None:
+    """The GPU share of :data:`GPU_SHARE_ENV` (``None``: unset, the whole GPU)."""
+    text = os.environ.get(GPU_SHARE_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        share = float(text)
+    except ValueError:
+        share = math.nan
+    if not 0 < share <= 1:
+        raise InvalidValueError(
+            f"{GPU_SHARE_ENV}={text!r} must be the share of the GPU this process may use, a number in (0, 1] "
+            "(sb3-vsimba sweep sets it from --gpus-per-run); unset it to plan for the whole GPU."
+        )
+    return share
 
 
 class EpisodeStartFrames:
@@ -250,13 +279,17 @@ class EpisodeStartFrames:
     SB3's ``VecFrameStack``, copies of the reset frame for DMC). Each distinct non-zero frame is kept once, so
     both of those paddings cost one frame per episode. Episodes leave the buffer in the order they entered it,
     so their frames are released first in, first out. When episodes are so short that the ring is full, it
-    grows (with a warning) rather than drop frames that live transitions still need.
+    grows rather than drop frames that live transitions still need, warning the first time only: the store
+    doubles each time, so one short run would otherwise warn several times about the same cause.
 
     :param capacity: Initial number of frames
     :param frame_shape: Shape of one frame
     :param dtype: Frame dtype
     :param device: ``None`` for NumPy storage, else the torch device holding the frames
     """
+
+    # Whether the store warned that it grows (a class default, for stores pickled before it existed).
+    _growth_warned = False
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], dtype: np.dtype, device: th.device | None) -> None:
         self.frame_shape = frame_shape
@@ -310,11 +343,13 @@ class EpisodeStartFrames:
 
     def _grow(self, capacity: int) -> None:
         frame_bytes = math.prod(self.frame_shape) * self.dtype.itemsize
-        warnings.warn(
-            f"FrameStackReplayBuffer: episodes are short for the buffer size, the episode-start frame store "
-            f"grows from {self.capacity} to {capacity} frames ({capacity * frame_bytes / 1e9:.2f} GB), beyond "
-            "the memory estimated at construction."
-        )
+        if not self._growth_warned:
+            self._growth_warned = True
+            warnings.warn(
+                f"FrameStackReplayBuffer: episodes are short for the buffer size, the episode-start frame store "
+                f"grows from {self.capacity} to {capacity} frames ({capacity * frame_bytes / 1e9:.2f} GB), beyond "
+                "the memory estimated at construction (said once: it grows further as needed without a warning)."
+            )
         live = np.arange(self.tail, self.head)
         frames = _allocate((capacity, *self.frame_shape), self.dtype, self.device)
         (rows,) = _indices(frames, live % capacity)

@@ -198,6 +198,22 @@ def test_start_store_is_released_just_in_time(buffer_size: int, needed: int) -> 
         assert any("frame store grows" in str(w.message) for w in caught) == grows
 
 
+def test_start_store_growth_warns_once_per_buffer() -> None:
+    """Growing from 1 frame to hold 3-step episodes doubles the store several times; one warning says it, and a
+    second buffer warns again."""
+    padding = np.random.default_rng(9).integers(0, 256, FRAME, dtype=np.uint8)
+    venv = gym_stacked(FRAME, padding, n_envs=1, schedules=[([3], [False])])
+    transitions = record(venv, 40)
+    for _ in range(2):
+        ours, reference = make_pair(venv, buffer_size=30)
+        ours.start_frames = EpisodeStartFrames(1, FRAME, np.dtype(np.uint8), None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            fill_and_compare(ours, reference, transitions)
+        assert ours.start_frames.capacity >= 16  # 1 -> 2 -> 4 -> 8 -> 16 at least: four growths
+        assert sum("frame store grows" in str(w.message) for w in caught) == 1
+
+
 def test_channels_order_is_detected_like_vec_frame_stack() -> None:
     first, last = sb3_stacked(FRAME, None), sb3_stacked(FRAME[1:] + FRAME[:1], None)  # type: ignore[arg-type]
     assert make_pair(first, 30)[0].channels_first

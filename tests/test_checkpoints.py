@@ -1,5 +1,6 @@
-"""ResumableCheckpointCallback and resume() (issue 7): real SIGKILLs of a training process (also between writing a
-checkpoint and renaming it), a resumed run bitwise equal to an uninterrupted one, the disk pre-flight.
+"""ResumableCheckpointCallback and resume() (docs/guide/checkpoints.md): real SIGKILLs of a training process
+(also between writing a checkpoint and renaming it), a resumed run bitwise equal to an uninterrupted one, the disk
+pre-flight.
 
 Run as a script, this file is the training process that the SIGKILL test kills:
 ``python tests/test_checkpoints.py RUN_DIR TOTAL_STEPS [--resume] [--pause-at-commit K]``.
@@ -45,6 +46,7 @@ from sb3_vsimba.checkpoints import (
     latest_checkpoint,
     load_checkpoint,
     resume,
+    store,
     tensorboard_dirs,
 )
 
@@ -111,6 +113,7 @@ class PausingCheckpoints(ResumableCheckpointCallback):
         if self.commits == self.pause_at_commit:
             time.sleep(600)
         super()._commit(tmp, final)
+        print(f"committed {final.name}", flush=True)  # the writer thread renamed it: complete
 
 
 class PrintSteps(BaseCallback):
@@ -239,7 +242,7 @@ def test_resumed_run_is_bitwise_the_uninterrupted_run(tmp_path, n_envs, episode_
     reference_steps = {c.num_timesteps: c for c in find_checkpoints(tmp_path / "ref" / "checkpoints")}
     for checkpoint in find_checkpoints(tmp_path / "run" / "checkpoints"):
         other = reference_steps[checkpoint.num_timesteps]
-        buffers = (load_from_pkl(path / ckpt.REPLAY_BUFFER_FILE) for path in (checkpoint.path, other.path))
+        buffers = (ckpt.read_replay_buffer(path) for path in (checkpoint.path, other.path))
         assert_same(*map(buffer_data, buffers))
         scalers = (load_from_pkl(path / ckpt.VEC_NORMALIZE_FILE) for path in (checkpoint.path, other.path))
         assert_same(*(vars(scaler.ret_rms) for scaler in scalers))
@@ -249,7 +252,7 @@ def test_cut_episodes_are_stored_as_truncated_and_full_episodes_are_kept(tmp_pat
     # Two envs with episodes of independent lengths, checkpoint at once (step 50): episodes in flight are cut.
     train_run(tmp_path, 60, n_envs=2, episode_end_wait=0)
     (checkpoint,) = find_checkpoints(tmp_path / "checkpoints")
-    buffer = load_from_pkl(checkpoint.path / ckpt.REPLAY_BUFFER_FILE)
+    buffer = ckpt.read_replay_buffer(checkpoint.path)
     # The same run without checkpoints, up to there: what the envs themselves said at step 50.
     uncut = make_model(make_env(2)).learn(SAVE_FREQ).replay_buffer
     last = SAVE_FREQ // 2 - 1
@@ -266,7 +269,7 @@ def test_cut_episodes_are_stored_as_truncated_and_full_episodes_are_kept(tmp_pat
     # One env: the checkpoint waits for the episode end, so no transition is marked differently from the env's.
     single, _ = train_run(tmp_path / "single", 80)
     checkpoint = find_checkpoints(tmp_path / "single" / "checkpoints")[0]
-    buffer = load_from_pkl(checkpoint.path / ckpt.REPLAY_BUFFER_FILE)
+    buffer = ckpt.read_replay_buffer(checkpoint.path)
     assert checkpoint.num_timesteps >= SAVE_FREQ and buffer.dones[buffer.pos - 1, 0] == 1.0
     episode_ends = np.cumsum([info["l"] for info in single.ep_info_buffer])
     assert checkpoint.num_timesteps in episode_ends
@@ -275,8 +278,8 @@ def test_cut_episodes_are_stored_as_truncated_and_full_episodes_are_kept(tmp_pat
 class Snapshotting(ResumableCheckpointCallback):
     """Keeps a copy of the live run right after each checkpoint."""
 
-    def save_checkpoint(self) -> Path:
-        path = super().save_checkpoint()
+    def save_checkpoint(self, block: bool = True) -> Path:
+        path = super().save_checkpoint(block)
         self.after = snapshot(self.model)  # type: ignore[arg-type]
         self.rngs = (random.getstate(), np.random.get_state(), th.get_rng_state(), self.model.action_space.sample())
         return path
@@ -289,7 +292,7 @@ def test_a_checkpoint_restores_model_optimizers_temperature_buffer_scaler_rngs_a
     assert checkpoint.num_timesteps == 60 and model._n_updates == 40
     assert set(checkpoint.manifest["files"]) == {
         ckpt.MODEL_FILE,
-        ckpt.REPLAY_BUFFER_FILE,
+        store.REPLAY_STATE_FILE,  # the replay buffer's small state; its arrays are chunks beside the checkpoints
         ckpt.VEC_NORMALIZE_FILE,
         ckpt.RETURNS_FILE,
         ckpt.STATE_FILE,
@@ -429,14 +432,14 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
     kill(first)
     folder = tmp_path / "run" / "checkpoints"
     (tmp_dir,) = folder.glob(f"{ckpt.TMP_PREFIX}{pending}-*")
-    assert {ckpt.MODEL_FILE, ckpt.REPLAY_BUFFER_FILE, ckpt.STATE_FILE, ckpt.MANIFEST} <= set(os.listdir(tmp_dir))
+    assert {ckpt.MODEL_FILE, store.REPLAY_STATE_FILE, ckpt.STATE_FILE, ckpt.MANIFEST} <= set(os.listdir(tmp_dir))
     (complete,) = find_checkpoints(folder)
     assert complete.path.name != pending and latest_checkpoint(folder) == complete
     kept = digest(complete.path)
 
     # Kill 2: resumed, then killed in the middle of a rollout, a few steps after its first checkpoint.
     second = start(tmp_path / "run", total, "--keep-last", "2", "--resume")
-    written = int(read_until(second, "committing").split()[1].split("_")[1])
+    written = int(read_until(second, "committed").split()[1].split("_")[1])
     killed_at = int(read_until(second, "step", str(written + 7)).split()[1])
     kill(second)
     assert not list(folder.glob(f"{ckpt.TMP_PREFIX}*")), "the killed writer's folder is removed at restart"
@@ -456,7 +459,7 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
     assert len(kept_steps) == 2 and set(kept_steps) <= set(reference_steps)
     for checkpoint in find_checkpoints(folder):
         other = reference_steps[checkpoint.num_timesteps].path
-        buffers = (load_from_pkl(path / ckpt.REPLAY_BUFFER_FILE) for path in (checkpoint.path, other))
+        buffers = (ckpt.read_replay_buffer(path) for path in (checkpoint.path, other))
         assert_same(*map(buffer_data, buffers))
         scaler, reference_scaler = (load_from_pkl(p / ckpt.VEC_NORMALIZE_FILE) for p in (checkpoint.path, other))
         assert_same(vars(scaler.ret_rms), vars(reference_scaler.ret_rms))
@@ -467,7 +470,7 @@ def test_incomplete_and_damaged_checkpoints_are_never_resumed_from(tmp_path):
     model.learn(81, callback=ResumableCheckpointCallback(20, tmp_path, keep_last=3, episode_end_wait=0))
     assert [c.num_timesteps for c in find_checkpoints(tmp_path)] == [40, 60, 80]
     newest = find_checkpoints(tmp_path)[-1].path
-    with open(newest / ckpt.REPLAY_BUFFER_FILE, "r+b") as file:  # a torn write
+    with open(newest / ckpt.MODEL_FILE, "r+b") as file:  # a torn write
         file.truncate(100)
     with pytest.warns(UserWarning, match="incomplete or damaged checkpoint"):
         assert latest_checkpoint(tmp_path).num_timesteps == 60
@@ -517,7 +520,7 @@ def test_cli_resume_continues_a_killed_run(tmp_path):
 
 def test_size_estimate_bounds_the_real_checkpoint(tmp_path):
     model = make_model(make_env())
-    model.learn(51, callback=ResumableCheckpointCallback(50, tmp_path, episode_end_wait=0))
+    model.learn(51, callback=ResumableCheckpointCallback(50, tmp_path, episode_end_wait=0, incremental=False))
     checkpoint = latest_checkpoint(tmp_path)
     size = checkpoint_size(model)
     real_buffer = checkpoint.manifest["files"][ckpt.REPLAY_BUFFER_FILE]

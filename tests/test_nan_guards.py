@@ -1,5 +1,5 @@
-"""NaN / inf guards (issue 7): a non-finite reward, action or parameter stops training with a message naming it and
-the step, and the last good checkpoint stays exactly as it was written (and resumes)."""
+"""NaN / inf guards (docs/guide/checkpoints.md): a non-finite reward, action or parameter stops training with a
+message naming it and the step, and the last good checkpoint stays exactly as it was written (and resumes)."""
 
 from __future__ import annotations
 
@@ -50,8 +50,8 @@ class RecordingCheckpoints(ResumableCheckpointCallback):
         super().__init__(*args, **kwargs)
         self.written: dict[str, dict[str, str]] = {}
 
-    def save_checkpoint(self) -> Path:
-        path = super().save_checkpoint()
+    def save_checkpoint(self, block: bool = True) -> Path:
+        path = super().save_checkpoint(block=True)  # complete, to digest
         self.written[path.name] = digest(path)
         return path
 

@@ -8,11 +8,13 @@ run is mostly the start of its process. The grid, SIGKILL and overhead tests are
 import json
 import math
 import os
+import re
 import shlex
 import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +22,16 @@ import pytest
 import torch as th
 from rl_zoo3.utils import StoreDict
 
-from sb3_vsimba import VSimbaSAC
+from sb3_vsimba import VSimbaSAC, buffers
 from sb3_vsimba.baselines import DrQv2Policy
-from sb3_vsimba.buffers import estimate_memory
+from sb3_vsimba.buffers import GPU_SHARE_ENV, estimate_memory
 from sb3_vsimba.cli import plot
 from sb3_vsimba.envs import PAPER_TASKS
 from sb3_vsimba.sweep import VARIANTS, RunSpec, plan_runs, run_sweep, sweep_status
 from sb3_vsimba.sweep.cli import sweep
+from sb3_vsimba.sweep.engine import RunFailed, train_environment, train_task
 from sb3_vsimba.sweep.grid import PROCESS_MARGIN, parse_bytes, parse_seeds, parse_tasks
-from sb3_vsimba.sweep.state import DONE_FILE, LOG_FILE, RUN_FILE, read_json
+from sb3_vsimba.sweep.state import DONE_FILE, LOG_FILE, RUN_FILE, read_json, run_status, status_table, write_json
 from sb3_vsimba.train import VSimbaExperimentManager, train
 from sb3_vsimba.vec_env import VecReturnScaling
 
@@ -136,6 +139,23 @@ def test_plan_runs_commands_and_estimates(tmp_path):
     assert no_ln.replay_bytes - frames < 500_000 * 200
     # Checkpoints are on for 500k-step runs: two kept, each with the replay buffer.
     assert 2 * no_ln.replay_bytes < no_ln.disk_bytes < 2 * no_ln.replay_bytes + 10 * 10**9
+
+
+def test_a_user_policy_kwarg_that_the_variant_also_sets_wins(tmp_path):
+    """A variant's policy_kwargs and the user's share a key: the plan takes the user's value (rl-zoo's parser reads
+    it back from the command line) instead of failing on the repeated keyword."""
+    (run,) = plan_runs(
+        tmp_path,
+        ["dmc-cheetah-run"],
+        ["0"],
+        ["no-ln"],
+        hyperparams=["policy_kwargs:dict(use_layer_norm=True, n_critics=2)"],
+    )
+    args = run.train_args
+    parsed = StoreDict(["--hyperparams"], "hyperparams", nargs="+")
+    namespace = type("Namespace", (), {})()
+    parsed(None, namespace, list(args[args.index("--hyperparams") + 1 :]))
+    assert namespace.hyperparams == {"policy_kwargs": {"use_layer_norm": True, "n_critics": 2}}
 
 
 def test_dry_run_prints_every_run_and_starts_nothing(tmp_path, capsys):
@@ -374,3 +394,132 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys
     assert len(attempts) == 2 and f"--resume {run.run_dir}" in attempts[1]
     assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
     assert "1 runs: 0 queued, 0 running, 1 done, 0 failed" in capsys.readouterr().out
+
+
+# Preemption, interrupted runs, lost nodes, GPU shares.
+
+
+def test_storage_auto_plans_for_the_run_share_of_the_gpu(monkeypatch):
+    """Four runs of a sweep with --gpus-per-run 0.25 start together and each sees the whole 80 GB GPU free: each
+    plans for its 20 GB share, so 32 GB of frames go to the host, 17 GB (plus the 2 GB margin) to the GPU."""
+    gb = 10**9
+    monkeypatch.setattr(buffers.th.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(buffers.th.cuda, "mem_get_info", lambda device: (80 * gb, 80 * gb))
+    env = train_environment(threads=1, gpus=0.25)
+    assert env[GPU_SHARE_ENV] == "0.25" and env.get("CUDA_VISIBLE_DEVICES") == os.environ.get("CUDA_VISIBLE_DEVICES")
+    monkeypatch.setenv(GPU_SHARE_ENV, env[GPU_SHARE_ENV])
+    cuda = th.device("cuda")
+    assert buffers.auto_storage_device(cuda, 32 * gb) is None
+    assert buffers.auto_storage_device(cuda, 17 * gb) == cuda
+    assert buffers.auto_storage_device(cuda, 18 * gb + 1) is None  # 20 GB share - 2 GB margin
+    # A whole GPU (or none) sets no share: the free memory decides, as outside a sweep.
+    assert GPU_SHARE_ENV not in train_environment(threads=1, gpus=1.0)
+    assert train_environment(threads=1, gpus=0)["CUDA_VISIBLE_DEVICES"] == ""
+    monkeypatch.delenv(GPU_SHARE_ENV)
+    assert buffers.auto_storage_device(cuda, 32 * gb) == cuda
+    monkeypatch.setenv(GPU_SHARE_ENV, "1.5")
+    with pytest.raises(ValueError, match=f"{GPU_SHARE_ENV}='1.5' must be the share of the GPU"):
+        buffers.auto_storage_device(cuda, gb)
+
+
+def test_a_preempted_run_shows_preempted_beside_its_attempts(tmp_path):
+    """The files of a run that was preempted once and waits to start again: the table and the summary say so."""
+    run = _tiny_run(tmp_path / "sweep")
+    write_json(run.folder / RUN_FILE, {"state": "preempted", "attempts": 2, "preemptions": 1, "error": None})
+    (status,) = [run_status(run.to_dict())]
+    assert status.state == "preempted" and status.preemptions == 1 and status.attempts == 2
+    table = status_table([status])
+    row = next(line for line in table.splitlines() if line.startswith(run.key))
+    assert row.split()[1:4] == ["preempted", "2", "(1"] and "FAILED" not in table
+    assert "1 runs: 0 queued, 0 running, 0 done, 0 failed, 1 preempted; ETA" in table
+
+
+def _tiny_run(storage: Path) -> RunSpec:
+    (run,) = plan_runs(
+        storage.resolve(), TASKS[:1], ["0"], ["vsimba"], 300, TINY[5:], TINY[1:4], [*EVAL, "--checkpoint-freq", "100"]
+    )
+    return run
+
+
+@pytest.mark.timeout(600)
+def test_an_interrupted_train_that_exits_0_is_retried_not_done(tmp_path, monkeypatch):
+    """rl-zoo catches the KeyboardInterrupt of a SIGINT, saves the model and exits 0: the attempt is a failure
+    (Ray retries it from the checkpoint), not the end of the run."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    run = _tiny_run(tmp_path / "sweep")
+    with ThreadPoolExecutor(1) as pool:
+        attempt = pool.submit(train_task, run.to_dict(), 1, 0.0)
+        deadline = time.monotonic() + 600
+        while not (run.run_dir / "evaluations.npz").is_file():  # in learn(), at step 80
+            assert not attempt.done() and time.monotonic() < deadline, attempt.result()
+            time.sleep(0.05)
+        os.kill(read_json(run.folder / RUN_FILE)["pid"], signal.SIGINT)
+        with pytest.raises(RunFailed, match=r"train exited with code 0 at \d+ of 300 agent steps"):
+            attempt.result(timeout=120)
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps < 300
+    assert not (run.folder / DONE_FILE).exists() and read_json(run.folder / RUN_FILE)["state"] == "queued"
+
+
+@pytest.mark.slow
+def test_a_preempted_run_is_requeued_without_counting_a_failure(tmp_path, ray_tmpdir, capsys):
+    """SIGTERM to a run's train after its first checkpoint, with --max-failures 0: the train writes a checkpoint
+    and exits with status 75, the run shows "preempted", the driver submits it again, and it finishes from that
+    checkpoint with each evaluation once."""
+    storage = tmp_path / "sweep"
+    command, run = _tiny_sweep(storage, "--max-failures", "0")
+    sweep_process = subprocess.Popen(
+        command, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    _wait(lambda: _checkpoint_written(run, 125), sweep_process)
+    first = read_json(run.folder / RUN_FILE)
+    os.kill(first["pid"], signal.SIGTERM)
+    _wait(lambda: read_json(run.folder / RUN_FILE).get("preemptions") == 1, sweep_process, timeout=120)
+    output, _ = sweep_process.communicate(timeout=600)
+    assert sweep_process.returncode == 0, output
+    state = read_json(run.folder / RUN_FILE)
+    assert state["state"] == "done" and state["attempts"] == 2 and state["preemptions"] == 1
+    attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
+    preempted_at = int(re.search(r"preempted by SIGTERM at step (\d+)", attempts[0]).group(1))
+    assert preempted_at >= 125 and f"--resume {run.run_dir}" in attempts[1]
+    assert state["start_steps"] == preempted_at, "the second attempt starts from the preemption's checkpoint"
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
+    with np.load(run.run_dir / "evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [80, 160, 240])
+    sweep(["--status", str(storage)])
+    out = capsys.readouterr().out
+    assert "2 (1 preempted)" in out and "1 runs: 0 queued, 0 running, 1 done, 0 failed" in out
+
+
+@pytest.mark.slow
+def test_a_lost_node_restarts_its_run_on_the_other_node_from_its_checkpoint(tmp_path, ray_tmpdir):
+    """A Ray cluster of a head (no CPUs: no run lands there) and two one-CPU nodes on this machine. The node that
+    runs the run is removed after the run's first checkpoint: the train process dies with it, Ray retries the task
+    on the other node, which resumes from that checkpoint, and the sweep finishes with each evaluation once."""
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0}, enable_token_auth=False)
+    try:
+        nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
+        cluster.wait_for_nodes()
+        command, run = _tiny_sweep(tmp_path / "sweep", "--address", cluster.address, "--memory-per-run", "1G")
+        sweep_process = subprocess.Popen(
+            command, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        _wait(lambda: _checkpoint_written(run, 125), sweep_process)
+        first = read_json(run.folder / RUN_FILE)
+        (lost,) = [node for node in nodes if node.node_id == first["node_id"]]
+        cluster.remove_node(lost, allow_graceful=False)
+        _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=60)  # the run died with its node
+        output, _ = sweep_process.communicate(timeout=600)
+    finally:
+        cluster.shutdown()
+    assert sweep_process.returncode == 0, output
+    state = read_json(run.folder / RUN_FILE)
+    assert state["state"] == "done" and state["attempts"] == 2 and state["start_steps"] == 125
+    (other,) = [node for node in nodes if node is not lost]
+    assert state["node_id"] == other.node_id != first["node_id"]
+    attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
+    assert len(attempts) == 2 and f"--resume {run.run_dir}" in attempts[1]
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
+    with np.load(run.run_dir / "evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [80, 160, 240])

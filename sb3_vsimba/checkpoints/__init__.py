@@ -1,4 +1,4 @@
-"""Crash-safe checkpoints that resume an off-policy run exactly (issue 7).
+"""Crash-safe checkpoints that resume an off-policy run exactly (docs/guide/checkpoints.md).
 
 SB3's ``CheckpointCallback`` saves the model, and optionally the replay buffer and ``VecNormalize`` statistics, as
 loose files that a kill can leave half-written, and nothing restores the rest of a run: the RNG states, the
@@ -33,9 +33,12 @@ evaluations. Points logged between the checkpoint and the kill are logged again 
 first copies are purged (:class:`TensorboardPurge`, SummaryWriter's ``purge_step``). ``Monitor`` CSV files are
 the env builder's business (SB3's ``Monitor`` rewrites them unless built with ``override_existing=False``).
 
-Writing: into ``save_path/.tmp-checkpoint_<steps>_steps-<pid>``, every file and the folder fsync'ed, a
-``manifest.json`` listing the files and their sizes written last, then renamed to
-``save_path/checkpoint_<steps>_steps`` (an atomic rename) and the last ``keep_last`` kept. Before the first
+Writing: a snapshot on the training thread, then by a writer thread while training goes on, into
+``save_path/.tmp-checkpoint_<steps>_steps-<pid>``: the replay rows added since the previous checkpoint as chunk files
+in ``save_path/replay_chunks`` (:mod:`~sb3_vsimba.checkpoints.store`), every file and the folder fsync'ed, a
+``manifest.json`` listing the files and chunks with their sizes and SHA-256 checksums written last, then renamed to
+``save_path/checkpoint_<steps>_steps`` (an atomic rename) and the last ``keep_last`` kept. Resume verifies the
+checksums and falls back to the previous complete checkpoint past a damaged one. Before the first
 checkpoint the free disk space is checked against ``keep_last + 1`` checkpoints of the replay buffer's
 full-capacity size (a pickled buffer always has that size); before each one, against one more. A checkpoint is
 refused with ``FloatingPointError`` if a parameter, an optimizer state, the reward-scaling statistics or the
@@ -43,9 +46,10 @@ stored rewards / actions are non-finite, so the last good checkpoint is the newe
 
 The package's modules, each importing only those before it: :mod:`~sb3_vsimba.checkpoints.layout` (the folder
 layout, the size estimate, atomic file operations), :mod:`~sb3_vsimba.checkpoints.callback_state` (the callbacks'
-states), :mod:`~sb3_vsimba.checkpoints.rng` (episode restarts, RNG states), :mod:`~sb3_vsimba.checkpoints.callback`
-(:class:`ResumableCheckpointCallback`) and :mod:`~sb3_vsimba.checkpoints.resuming` (:func:`load_checkpoint`,
-:func:`resume`).
+states), :mod:`~sb3_vsimba.checkpoints.rng` (episode restarts, RNG states), :mod:`~sb3_vsimba.checkpoints.preemption`
+(SIGTERM / SIGUSR1: a checkpoint of the current step, then exit status 75), :mod:`~sb3_vsimba.checkpoints.callback`
+(:class:`ResumableCheckpointCallback`, which also imports :mod:`~sb3_vsimba.checkpoints.store`, the chunk store) and
+:mod:`~sb3_vsimba.checkpoints.resuming` (:func:`load_checkpoint`, :func:`resume`).
 """
 
 from sb3_vsimba.checkpoints.callback import ResumableCheckpointCallback, check_finite
@@ -74,8 +78,15 @@ from sb3_vsimba.checkpoints.layout import (
     find_checkpoints,
     latest_checkpoint,
 )
+from sb3_vsimba.checkpoints.preemption import (
+    PREEMPTED_EXIT_CODE,
+    PREEMPTION_SIGNALS,
+    PreemptionSignals,
+    TrainingPreempted,
+)
 from sb3_vsimba.checkpoints.resuming import load_checkpoint, resume
 from sb3_vsimba.checkpoints.rng import episode_seeds, restart_episodes, rng_states, set_rng_states
+from sb3_vsimba.checkpoints.store import CorruptCheckpointError, read_replay_buffer
 
 __all__ = [
     "CALLBACK_ATTRIBUTES",
@@ -83,6 +94,8 @@ __all__ = [
     "FORMAT_VERSION",
     "MANIFEST",
     "MODEL_FILE",
+    "PREEMPTED_EXIT_CODE",
+    "PREEMPTION_SIGNALS",
     "REPLAY_BUFFER_FILE",
     "RETURNS_FILE",
     "STATE_FILE",
@@ -90,9 +103,12 @@ __all__ = [
     "VEC_NORMALIZE_FILE",
     "Checkpoint",
     "CheckpointSize",
+    "CorruptCheckpointError",
     "InsufficientDiskSpaceError",
+    "PreemptionSignals",
     "ResumableCheckpointCallback",
     "TensorboardPurge",
+    "TrainingPreempted",
     "callback_tree",
     "check_disk_space",
     "check_finite",
@@ -101,6 +117,7 @@ __all__ = [
     "find_checkpoints",
     "latest_checkpoint",
     "load_checkpoint",
+    "read_replay_buffer",
     "restart_episodes",
     "resume",
     "resume_callbacks",

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import os
 import pickle
 import shutil
+import threading
+import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_vsimba.checkpoints import store
 from sb3_vsimba.checkpoints.callback_state import (
     _callback_keys,
     _callback_state,
@@ -33,6 +39,7 @@ from sb3_vsimba.checkpoints.layout import (
     STATE_FILE,
     TMP_PREFIX,
     VEC_NORMALIZE_FILE,
+    InsufficientDiskSpaceError,
     _fsync,
     _remove_dir,
     _tensors,
@@ -40,7 +47,25 @@ from sb3_vsimba.checkpoints.layout import (
     check_disk_space,
     find_checkpoints,
 )
+from sb3_vsimba.checkpoints.preemption import PreemptionSignals, stop_if_preempted
 from sb3_vsimba.checkpoints.rng import _truncate_open_episodes, episode_seeds, restart_episodes, rng_states
+from sb3_vsimba.checkpoints.store import REPLAY_STATE_FILE, HashingWriter, ReplaySnapshot, ReplayStore
+
+
+@dataclass
+class _Write:
+    """A checkpoint snapshotted on the training thread, written by its own thread."""
+
+    steps: int
+    tmp: Path
+    final: Path
+    files: dict[str, bytes | tuple[int, str]]  # the bytes to write, or (size, sha256) of a file written already
+    replay: ReplaySnapshot | None
+    thread: threading.Thread | None = None
+    adds: int = 0  # adds since the snapshot
+    error: BaseException | None = None
+    committed: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
 
 
 class ResumableCheckpointCallback(BaseCallback):
@@ -54,6 +79,16 @@ class ResumableCheckpointCallback(BaseCallback):
     Pass it to ``learn()`` directly or in a list / ``CallbackList`` (not as an ``EvalCallback`` child: SB3 only
     signals rollout starts to those), with the run's other callbacks; give :func:`resume` the same ones.
 
+    The periodic checkpoints are written in the background: the training thread takes a consistent snapshot (the
+    model, optimizers, scaler, RNG and callback states as bytes; the replay buffer's small state and its index
+    range, :mod:`sb3_vsimba.checkpoints.store`) and a writer thread writes it while training goes on. A checkpoint
+    is complete once its manifest is fsync'ed and its folder renamed; the next one first waits for it.
+    :meth:`save_checkpoint` (block by default) returns once its checkpoint is complete, :meth:`wait` waits for the
+    one being written: call either before the process exits (the writer thread is not a daemon, so a normal
+    interpreter exit waits for it too). A failed write stops training at the next step with its error; a full
+    disk (``ENOSPC``) as a one-line :class:`InsufficientDiskSpaceError`, the partial checkpoint removed and the
+    previous ones intact.
+
     :param save_freq: agent steps between checkpoints (``num_timesteps``, summed over envs)
     :param save_path: the folder of the ``checkpoint_<steps>_steps`` folders
     :param keep_last: complete checkpoints kept (older ones are deleted after a new one is written)
@@ -64,6 +99,9 @@ class ResumableCheckpointCallback(BaseCallback):
     :param save_on_training_end: also write one when ``learn()`` returns (off by default: rl-zoo calls
         ``on_training_end`` after a ``KeyboardInterrupt`` too, which may land in the middle of an update)
     :param seed: seed of the episode restarts; ``None``: the model's seed, or one drawn at the first checkpoint
+    :param incremental: write the replay buffer as chunks of the rows added since the previous checkpoint
+        (:mod:`sb3_vsimba.checkpoints.store`); ``False``: the full pickle of ``save_replay_buffer`` in every
+        checkpoint, written on the training thread (as buffers the store does not know always are)
     :param verbose: 1 prints each checkpoint
     """
 
@@ -76,6 +114,7 @@ class ResumableCheckpointCallback(BaseCallback):
         check_disk: bool = True,
         save_on_training_end: bool = False,
         seed: int | None = None,
+        incremental: bool = True,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -100,6 +139,11 @@ class ResumableCheckpointCallback(BaseCallback):
         self._last_dones: np.ndarray | None = None
         self._callbacks: list[BaseCallback] = []
         self._learn_arguments: dict[str, Any] = {}
+        self.incremental = incremental
+        self._store = ReplayStore(self.save_path)
+        self._pending: _Write | None = None
+        #: SIGTERM / SIGUSR1 during learn(): a checkpoint at the next rollout start, then TrainingPreempted.
+        self.preemption = PreemptionSignals()
 
     def get_checkpoint_state(self) -> dict[str, Any]:
         return {"last_checkpoint_step": self.last_checkpoint_step, "seed": self.seed}
@@ -117,6 +161,7 @@ class ResumableCheckpointCallback(BaseCallback):
                 "ResumableCheckpointCallback acts at rollout starts, which SB3 signals to the callbacks given to "
                 "learn() only: pass it in learn(callback=[...]), not as the child of another callback."
             )
+        self.wait()  # a checkpoint still written since an earlier learn() call ended with an error
         self._callbacks = callback_tree(root)
         self._learn_arguments = {k: self.locals[k] for k in ("log_interval", "tb_log_name") if k in self.locals}
         if self.last_checkpoint_step is None:
@@ -128,14 +173,25 @@ class ResumableCheckpointCallback(BaseCallback):
             if self.verbose:
                 print(f"Removing the incomplete checkpoint {stale}")
             shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+        # Chunks of a killed writer, which no manifest names.
+        self._store.collect_garbage([checkpoint.manifest for checkpoint in find_checkpoints(self.save_path)])
         if self.check_disk:
             check_disk_space(self.save_path, self.model, self.keep_last + 1)
+        self.preemption.install()
 
     def _on_step(self) -> bool:
         self._last_dones = np.asarray(self.locals["dones"], dtype=bool)
+        job = self._pending
+        if job is not None:  # SB3 calls on_step before it stores the step's transition
+            if job.done.is_set():
+                self.wait()  # raises the writer's error, if any
+            elif job.replay is not None:
+                job.adds += 1
+                job.replay.wait_for_adds(job.adds)
         return True
 
     def _on_rollout_start(self) -> None:
+        stop_if_preempted(self)  # the step before this rollout is stored and its update done
         if self._last_dones is None:
             return  # no step yet in this learn() call
         steps = self.model.num_timesteps
@@ -145,21 +201,35 @@ class ResumableCheckpointCallback(BaseCallback):
         if self._due_since is None:
             self._due_since = steps
         if self._last_dones.all() or steps - self._due_since >= self.episode_end_wait:
-            self.save_checkpoint()
+            self.save_checkpoint(block=False)
 
     def _on_training_end(self) -> None:
+        self.preemption.restore()
+        self.wait()
         if self.save_on_training_end and self.model.num_timesteps != self.last_checkpoint_step:
             self.save_checkpoint()
 
-    def save_checkpoint(self) -> Path:
-        """Write a checkpoint of the run now, restarting the episodes; return its folder."""
+    def save_checkpoint(self, block: bool = True) -> Path:
+        """Write a checkpoint of the run now, restarting the episodes; return its folder.
+
+        The snapshot is taken at once (after the checkpoint being written, if any, is complete); the files are
+        written by a writer thread while training goes on.
+
+        :param block: wait until the checkpoint is complete (its manifest fsync'ed, its folder renamed) before
+            returning; ``False`` returns after the snapshot (the periodic checkpoints do): :meth:`wait` then waits
+        :return: the folder the checkpoint has (complete on return only with ``block=True``)
+        """
+        self.wait()
         model = self.model
         steps = model.num_timesteps
         check_finite(model)
-        if self.check_disk:
+        buffer = getattr(model, "replay_buffer", None)
+        if self.check_disk and self.incremental and buffer is not None and store.buffer_rings(buffer, 0) is not None:
+            check_disk_space(self.save_path, model, 1, rotation_frees=False)  # at most every row once more
+        elif self.check_disk:
             check_disk_space(self.save_path, model, 1 + min(self.keep_last, len(find_checkpoints(self.save_path))))
         if self._last_dones is not None:
-            _truncate_open_episodes(getattr(model, "replay_buffer", None), ~self._last_dones)
+            _truncate_open_episodes(buffer, ~self._last_dones)
         if self.seed is None:
             self.seed = model.seed if model.seed is not None else int(np.random.SeedSequence().generate_state(1)[0])
         self.last_checkpoint_step, self._due_since = steps, None
@@ -169,39 +239,84 @@ class ResumableCheckpointCallback(BaseCallback):
             shutil.rmtree(tmp)
         tmp.mkdir()
         try:
-            self._write_run(tmp)
+            replay = None
+            if buffer is not None and self.incremental:
+                replay = self._store.snapshot(buffer, steps // model.n_envs)
+            files = self._snapshot_run(tmp, pickle_buffer=buffer is not None and replay is None)
             n_eval = sum(isinstance(callback, EvalCallback) for callback in self._callbacks)
             restart_episodes(model, episode_seeds(self.seed, steps, n_eval), self._callbacks)
-            self._write_state(tmp, steps)
-        except BaseException:
+            files.update(self._snapshot_state(steps))
+        except BaseException as error:
             shutil.rmtree(tmp, ignore_errors=True)
+            if _disk_full(error):  # the buffer's full pickle is written now
+                raise self._write_error(error, final) from error
             raise
-        self._commit(tmp, final)
-        self.last_checkpoint = final
-        for old in find_checkpoints(self.save_path)[: -self.keep_last]:
-            _remove_dir(old.path)
-        _fsync(self.save_path)
-        if self.verbose:
-            print(f"Checkpoint at {steps} steps: {final}")
+        job = _Write(steps, tmp, final, files, replay)
+        job.thread = threading.Thread(target=self._write, args=(job,), name=f"checkpoint-{steps}", daemon=False)
+        self._pending = job
+        job.thread.start()
+        if block:
+            self.wait()
         return final
 
-    def _write_run(self, folder: Path) -> None:
-        """The model, replay buffer and ``VecNormalize`` statistics, before the episode restart: a ``VecNormalize``
-        with ``norm_obs=True`` updates its statistics at reset, which the resumed run does after restoring them."""
+    def wait(self) -> Path | None:
+        """Wait until the checkpoint being written in the background is complete.
+
+        :return: its folder, or ``None`` if none was being written
+        :raises InsufficientDiskSpaceError: the disk filled while it was written (the partial checkpoint is
+            removed; the previous ones are intact); any other error of the writer is raised as it was
+        """
+        job = self._pending
+        if job is None:
+            return None
+        assert job.thread is not None
+        job.thread.join()
+        self._pending = None
+        if job.error is not None:
+            if _disk_full(job.error):
+                raise self._write_error(job.error, job.final) from job.error
+            raise job.error
+        return job.final
+
+    def _write_error(self, error: BaseException, final: Path) -> InsufficientDiskSpaceError:
+        """The one-line error of a checkpoint that the disk could not hold."""
+        where = getattr(error, "filename", None) or final
+        newest = find_checkpoints(self.save_path)
+        kept = f"the newest complete checkpoint, {newest[-1].path.name}, is intact" if newest else "none is complete"
+        return InsufficientDiskSpaceError(
+            f"The disk of {self.save_path} is full ({os.strerror(errno.ENOSPC)} writing {where}): training stopped at "
+            f"step {self.model.num_timesteps}, {final.name} was not written and its partial files were removed; "
+            f"{kept}. Free disk space, checkpoint to another disk (save_path) or keep fewer checkpoints (keep_last)."
+        )
+
+    def _snapshot_run(self, folder: Path, pickle_buffer: bool) -> dict[str, bytes | tuple[int, str]]:
+        """The model, the buffer's full pickle (when it is not written incrementally: to ``folder`` now) and the
+        ``VecNormalize`` statistics, before the episode restart: a ``VecNormalize`` with ``norm_obs=True`` updates
+        its statistics at reset, which the resumed run does after restoring them."""
         model = self.model
-        model.save(folder / MODEL_FILE)
-        if getattr(model, "replay_buffer", None) is not None:
-            model.save_replay_buffer(folder / REPLAY_BUFFER_FILE)  # type: ignore[attr-defined]
+        files: dict[str, bytes | tuple[int, str]] = {}
+        zipped = io.BytesIO()
+        model.save(zipped)
+        files[MODEL_FILE] = zipped.getvalue()
+        if pickle_buffer:
+            with open(folder / REPLAY_BUFFER_FILE, "wb") as file:
+                writer = HashingWriter(file)
+                model.save_replay_buffer(writer.buffered())  # type: ignore[attr-defined]
+                file.flush()
+                os.fsync(file.fileno())
+            files[REPLAY_BUFFER_FILE] = (writer.size, writer.digest.hexdigest())
         vec_normalize = model.get_vec_normalize_env()
         if vec_normalize is not None:
-            vec_normalize.save(str(folder / VEC_NORMALIZE_FILE))
-            with open(folder / RETURNS_FILE, "wb") as file:
-                np.save(file, vec_normalize.returns)
+            files[VEC_NORMALIZE_FILE] = pickle.dumps(vec_normalize)  # what VecNormalize.save writes
+            returns = io.BytesIO()
+            np.save(returns, vec_normalize.returns)
+            files[RETURNS_FILE] = returns.getvalue()
+        return files
 
-    def _write_state(self, folder: Path, steps: int) -> None:
-        """The callbacks' states and files and the RNG states (after the episode restart), then the manifest;
-        every file fsync'ed."""
+    def _snapshot_state(self, steps: int) -> dict[str, bytes | tuple[int, str]]:
+        """The callbacks' states and files and the RNG states, after the episode restart."""
         model = self.model
+        files: dict[str, bytes | tuple[int, str]] = {}
         callbacks = {}
         for key, callback in zip(_callback_keys(self._callbacks), self._callbacks, strict=True):
             callbacks[key] = _callback_state(callback)
@@ -210,7 +325,7 @@ class ResumableCheckpointCallback(BaseCallback):
                 for role, source in _eval_files(callback).items():
                     if os.path.exists(source):
                         saved[role] = f"eval-{key.replace('#', '-')}-{os.path.basename(source)}"
-                        shutil.copyfile(source, folder / saved[role])
+                        files[saved[role]] = Path(source).read_bytes()
                 callbacks[key]["eval_files"] = saved
         state = {
             "num_timesteps": steps,
@@ -221,21 +336,57 @@ class ResumableCheckpointCallback(BaseCallback):
             "callbacks": callbacks,
             "rng": rng_states(model),
         }
-        with open(folder / STATE_FILE, "wb") as file:
-            pickle.dump(state, file, protocol=pickle.HIGHEST_PROTOCOL)
-        files = {path.name: path.stat().st_size for path in sorted(folder.iterdir())}
-        for name in files:
-            _fsync(folder / name)
-        algorithm = type(model)
-        manifest = {
-            "format_version": FORMAT_VERSION,
-            "num_timesteps": steps,
-            "algorithm": f"{algorithm.__module__}:{algorithm.__qualname__}",
-            "files": files,
-        }
-        (folder / MANIFEST).write_text(json.dumps(manifest, indent=1))
-        _fsync(folder / MANIFEST)
-        _fsync(folder)
+        files[STATE_FILE] = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+        return files
+
+    def _write(self, job: _Write) -> None:
+        """The writer thread: the replay chunks and every file (fsync'ed, checksummed from the bytes written), the
+        manifest last, then the rename (:meth:`_commit`), the rotation and the deletion of unused chunks."""
+        try:
+            sizes: dict[str, int] = {}
+            checksums: dict[str, str] = {}
+            extra: dict[str, Any] = {}
+            if job.replay is not None:
+                written = self._store.write(job.replay, job.tmp, f"{job.steps}-{uuid.uuid4().hex[:8]}")
+                sizes[REPLAY_STATE_FILE], checksums[REPLAY_STATE_FILE] = written["state_file"]
+                extra = {"replay_buffer": written["replay_buffer"], "chunks": written["chunks"]}
+            for name, data in job.files.items():
+                sizes[name], checksums[name] = (
+                    data if isinstance(data, tuple) else store.write_file(job.tmp / name, data)
+                )
+            algorithm = type(self.model)
+            manifest = {
+                "format_version": FORMAT_VERSION,
+                "num_timesteps": job.steps,
+                "algorithm": f"{algorithm.__module__}:{algorithm.__qualname__}",
+                "files": dict(sorted(sizes.items())),
+                "sha256": dict(sorted(checksums.items())),
+                **extra,
+            }
+            store.write_file(job.tmp / MANIFEST, json.dumps(manifest, indent=1).encode())
+            _fsync(job.tmp)
+            self._commit(job.tmp, job.final)
+            job.committed = True
+            if job.replay is not None:
+                self._store.committed(job.replay)
+            self.last_checkpoint = job.final
+            kept = find_checkpoints(self.save_path)
+            for old in kept[: -self.keep_last]:
+                _remove_dir(old.path)
+            self._store.collect_garbage([checkpoint.manifest for checkpoint in kept[-self.keep_last :]])
+            _fsync(self.save_path)
+            if self.verbose:
+                print(f"Checkpoint at {job.steps} steps: {job.final}")
+        except BaseException as error:  # raised on the training thread by wait()
+            job.error = error
+            if not job.committed:
+                shutil.rmtree(job.tmp, ignore_errors=True)
+                if job.replay is not None:
+                    self._store.discard(job.replay)
+        finally:
+            if job.replay is not None:
+                job.replay._finish()
+            job.done.set()
 
     def _commit(self, tmp: Path, final: Path) -> None:
         """Make the written checkpoint ``tmp`` the complete checkpoint ``final`` (one atomic rename)."""
@@ -243,6 +394,10 @@ class ResumableCheckpointCallback(BaseCallback):
             _remove_dir(final)
         os.rename(tmp, final)
         _fsync(self.save_path)
+
+
+def _disk_full(error: BaseException) -> bool:
+    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def _running_statistics(vec_normalize: VecNormalize) -> dict[str, Any]:

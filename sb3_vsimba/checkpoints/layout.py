@@ -22,8 +22,9 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr
 
-#: Version of the checkpoint layout, written to every manifest.
-FORMAT_VERSION = 1
+#: Version of the checkpoint layout, written to every manifest (1: sizes only, the buffer's full pickle; 2: SHA-256
+#: checksums, the buffer as chunks of :mod:`sb3_vsimba.checkpoints.store` or as the full pickle). Both resume.
+FORMAT_VERSION = 2
 CHECKPOINT_PATTERN = re.compile(r"^checkpoint_(\d+)_steps$")
 TMP_PREFIX = ".tmp-"
 MANIFEST = "manifest.json"
@@ -64,7 +65,9 @@ class Checkpoint:
 
     @property
     def nbytes(self) -> int:
-        return sum(self.manifest["files"].values())
+        """Bytes of its files and of the replay chunks it names (shared with other checkpoints)."""
+        chunks = self.manifest.get("chunks", {}).values()
+        return sum(self.manifest["files"].values()) + sum(size for size, _ in chunks)
 
 
 def _gb(n_bytes: float) -> str:
@@ -144,19 +147,24 @@ class InsufficientDiskSpaceError(OSError):
     """Not enough free disk space for the checkpoints of a run."""
 
 
-def check_disk_space(save_path: str | os.PathLike, model: BaseAlgorithm, n_checkpoints: int) -> CheckpointSize:
+def check_disk_space(
+    save_path: str | os.PathLike, model: BaseAlgorithm, n_checkpoints: int, rotation_frees: bool = True
+) -> CheckpointSize:
     """Raise :class:`InsufficientDiskSpaceError` unless ``n_checkpoints`` checkpoints of ``model`` fit.
-
-    Complete checkpoints already in ``save_path`` count as space that the rotation gives back.
 
     :param save_path: the checkpoint folder (created if needed)
     :param model: the model, whose replay buffer is counted at full capacity
     :param n_checkpoints: checkpoints that must fit at once (``keep_last`` plus the one being written)
+    :param rotation_frees: count the complete checkpoints already in ``save_path`` (their files and chunks) as
+        space that the rotation gives back; ``False`` for the next incremental checkpoint, which writes at most one
+        checkpoint's size while the chunks it shares stay
     :return: the estimate of one checkpoint's size
     """
     os.makedirs(save_path, exist_ok=True)
     size = checkpoint_size(model)
-    existing = sum(checkpoint.nbytes for checkpoint in find_checkpoints(save_path))
+    checkpoints = find_checkpoints(save_path) if rotation_frees else []
+    chunks = {name: nbytes for c in checkpoints for name, (nbytes, _) in c.manifest.get("chunks", {}).items()}
+    existing = sum(sum(c.manifest["files"].values()) for c in checkpoints) + sum(chunks.values())  # each chunk once
     needed = n_checkpoints * size.total - existing
     free = shutil.disk_usage(save_path).free
     if needed > free:
@@ -170,16 +178,31 @@ def check_disk_space(save_path: str | os.PathLike, model: BaseAlgorithm, n_check
     return size
 
 
-def _read_manifest(path: Path) -> dict[str, Any] | None:
-    """The manifest of a checkpoint folder if it is complete (every listed file present with its size)."""
+def _check_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """The manifest of a checkpoint folder if it is complete (every listed file and replay chunk present with its
+    size; checksums are verified when the files are read), else ``None`` and what is wrong."""
     try:
         manifest = json.loads((path / MANIFEST).read_text())
-        files = manifest["files"]
-        if all((path / name).stat().st_size == size for name, size in files.items()):
-            return manifest
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    return None
+    except (OSError, ValueError) as error:
+        return None, f"{MANIFEST} cannot be read ({error})"
+    try:
+        files = {name: (path / name, size) for name, size in manifest["files"].items()}
+        files.update({name: (path.parent / name, size) for name, (size, _) in manifest.get("chunks", {}).items()})
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None, f"{MANIFEST} is malformed"
+    for name, (file, size) in files.items():
+        try:
+            actual = file.stat().st_size
+        except OSError:
+            return None, f"{name} is missing"
+        if actual != size:
+            return None, f"{name} has {actual} bytes, {MANIFEST} says {size}"
+    return manifest, ""
+
+
+def _read_manifest(path: Path) -> dict[str, Any] | None:
+    """The manifest of a checkpoint folder if it is complete (see :func:`_check_manifest`)."""
+    return _check_manifest(path)[0]
 
 
 def find_checkpoints(save_path: str | os.PathLike) -> list[Checkpoint]:
@@ -196,9 +219,9 @@ def find_checkpoints(save_path: str | os.PathLike) -> list[Checkpoint]:
         match = CHECKPOINT_PATTERN.match(path.name)
         if match is None or not path.is_dir():
             continue
-        manifest = _read_manifest(path)
+        manifest, problem = _check_manifest(path)
         if manifest is None:
-            warnings.warn(f"Skipping the incomplete or damaged checkpoint {path} (its files do not match manifest)")
+            warnings.warn(f"Skipping the incomplete or damaged checkpoint {path}: {problem}", stacklevel=2)
             continue
         checkpoints.append(Checkpoint(path, int(match.group(1)), manifest))
     return sorted(checkpoints, key=lambda checkpoint: checkpoint.num_timesteps)
@@ -212,9 +235,9 @@ def latest_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """
     path = Path(path)
     if CHECKPOINT_PATTERN.match(path.name):
-        manifest = _read_manifest(path)
+        manifest, problem = _check_manifest(path)
         if manifest is None:
-            raise FileNotFoundError(f"{path} is not a complete checkpoint (its files do not match {MANIFEST})")
+            raise FileNotFoundError(f"{path} is not a complete checkpoint: {problem}")
         return Checkpoint(path, int(CHECKPOINT_PATTERN.match(path.name).group(1)), manifest)  # type: ignore[union-attr]
     checkpoints = find_checkpoints(path)
     if not checkpoints:

@@ -3,28 +3,42 @@
 from __future__ import annotations
 
 import importlib
+import io
 import os
 import pickle
+import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_vsimba.checkpoints.callback_state import _restore_callbacks, callback_tree, resume_callbacks
 from sb3_vsimba.checkpoints.layout import (
+    CHECKPOINT_PATTERN,
     MODEL_FILE,
     REPLAY_BUFFER_FILE,
     RETURNS_FILE,
     STATE_FILE,
     VEC_NORMALIZE_FILE,
     Checkpoint,
+    find_checkpoints,
     latest_checkpoint,
 )
 from sb3_vsimba.checkpoints.rng import episode_seeds, restart_episodes, set_rng_states
+from sb3_vsimba.checkpoints.store import (
+    REPLAY_STATE_FILE,
+    CorruptCheckpointError,
+    read_replay_buffer,
+    read_verified,
+    register_origin,
+    sha256_file,
+)
 
 
 def _import_algorithm(path: str) -> type[BaseAlgorithm]:
@@ -35,26 +49,25 @@ def _import_algorithm(path: str) -> type[BaseAlgorithm]:
     return value
 
 
-def _restore_vec_normalize(model: BaseAlgorithm, checkpoint: Checkpoint) -> None:
-    """Copy the checkpoint's ``VecNormalize`` statistics into the env's wrapper of the same class."""
+def _restore_vec_normalize(model: BaseAlgorithm, checkpoint: Checkpoint, files: dict[str, bytes]) -> None:
+    """Copy the checkpoint's ``VecNormalize`` statistics (in ``files``, verified) into the env's wrapper of the
+    same class."""
     target = model.get_vec_normalize_env()
-    path = checkpoint.path / VEC_NORMALIZE_FILE
-    if not path.exists():
+    if VEC_NORMALIZE_FILE not in files:
         if target is not None:
             raise ValueError(
                 f"The env has a {type(target).__name__} but the run had none ({checkpoint.path}): build the env "
                 "as the run did (make_vsimba_env(..., reward_scaling=False))."
             )
         return
-    with open(path, "rb") as file:
-        saved: VecNormalize = pickle.load(file)
+    saved: VecNormalize = pickle.loads(files[VEC_NORMALIZE_FILE])
     if target is None or type(target) is not type(saved):
         raise ValueError(
             f"The run normalised rewards with {type(saved).__name__} ({checkpoint.path}); the env given has "
             f"{type(target).__name__ if target else 'none'}: build it as the run did (make_vsimba_env(...) has "
             "VecReturnScaling outermost)."
         )
-    returns = np.load(checkpoint.path / RETURNS_FILE)
+    returns = np.load(io.BytesIO(files[RETURNS_FILE]))
     if returns.shape != target.returns.shape:
         raise ValueError(
             f"The run had {len(returns)} envs, the env given has {target.num_envs}: build it as the run did"
@@ -79,7 +92,12 @@ def load_checkpoint(
     ``reset_num_timesteps=False`` and the same ``callback`` (:func:`resume` does), without drawing random numbers
     in between, or the continuation is not exact.
 
-    :param path: a checkpoint folder, or the folder of a :class:`ResumableCheckpointCallback` (its newest one)
+    Every file and replay chunk is checked against its size and SHA-256 checksum in the manifest as it is read. A
+    checkpoint that fails (a missing chunk, a block damaged at the same size) is skipped with a warning naming it
+    and the file, and the previous complete one is loaded; with none left, ``FileNotFoundError`` names the folder.
+
+    :param path: a checkpoint folder (then the older ones beside it are the fall-backs), or the folder of a
+        :class:`ResumableCheckpointCallback` (its newest one)
     :param env: the training env, built as the run built it (same wrappers, number of envs)
     :param callback: the run's callbacks, new instances built as the run built them
     :param device: torch device of the model
@@ -87,18 +105,69 @@ def load_checkpoint(
     :param custom_objects: passed to ``load`` (objects to replace when unpickling)
     :return: the model and the checkpoint's saved state (``num_timesteps``, ``total_timesteps``, ...)
     """
-    checkpoint = latest_checkpoint(path)
-    with open(checkpoint.path / STATE_FILE, "rb") as file:
-        state = pickle.load(file)
-    algorithm = algorithm or _import_algorithm(checkpoint.manifest["algorithm"])
-    model = algorithm.load(checkpoint.path / MODEL_FILE, env=env, device=device, custom_objects=custom_objects)
+    skipped = []
+    for checkpoint in _candidates(Path(path)):
+        try:
+            return _load(checkpoint, env, callback, device, algorithm, custom_objects)
+        except CorruptCheckpointError as error:
+            warnings.warn(
+                f"Skipping the damaged checkpoint {checkpoint.path}: {error.file} {error.reason}; trying the "
+                "previous complete one.",
+                stacklevel=2,
+            )
+            skipped.append(f"{checkpoint.path.name}: {error.file} {error.reason}")
+    folder = Path(path) if not CHECKPOINT_PATTERN.match(Path(path).name) else Path(path).parent
+    raise FileNotFoundError(
+        f"No intact checkpoint in {folder}: every complete one is damaged ({'; '.join(skipped)}). Restore the "
+        "folder from a copy, or start the run again without --resume."
+    )
+
+
+def _candidates(path: Path) -> list[Checkpoint]:
+    """The checkpoints to try, newest first: ``path`` (a checkpoint folder) and the older ones beside it, or every
+    complete one in the folder ``path``; raises ``FileNotFoundError`` when there is none."""
+    first = latest_checkpoint(path)
+    folder = path.parent if CHECKPOINT_PATTERN.match(path.name) else path
+    older = [c for c in find_checkpoints(folder) if c.num_timesteps < first.num_timesteps]
+    return [first, *reversed(older)]
+
+
+def _load(
+    checkpoint: Checkpoint,
+    env: GymEnv,
+    callback: MaybeCallback,
+    device: th.device | str,
+    algorithm: type[BaseAlgorithm] | None,
+    custom_objects: dict[str, Any] | None,
+) -> tuple[BaseAlgorithm, dict[str, Any]]:
+    """:func:`load_checkpoint` of one checkpoint; raises :class:`CorruptCheckpointError` before it changes the
+    callbacks or the RNGs if a file or chunk differs from its size or checksum."""
+    manifest = checkpoint.manifest
+    big = (REPLAY_BUFFER_FILE, REPLAY_STATE_FILE)  # verified as they are read
+    files = {name: read_verified(checkpoint.path, manifest, name) for name in manifest["files"] if name not in big}
+    state = pickle.loads(files[STATE_FILE])
+    algorithm = algorithm or _import_algorithm(manifest["algorithm"])
+    model = algorithm.load(io.BytesIO(files[MODEL_FILE]), env=env, device=device, custom_objects=custom_objects)
     if model.num_timesteps != state["num_timesteps"]:
         raise ValueError(
             f"{checkpoint.path}: the model has {model.num_timesteps} steps, the state file {state['num_timesteps']}: "
             "the checkpoint is inconsistent"
         )
-    if (checkpoint.path / REPLAY_BUFFER_FILE).exists():
+    if "replay_buffer" in manifest:
+        buffer = read_replay_buffer(checkpoint.path, manifest)
+        if not isinstance(buffer, ReplayBuffer):
+            raise TypeError(f"{checkpoint.path}: the replay buffer is a {type(buffer).__name__}, not a ReplayBuffer")
+        buffer.device = model.device  # as load_replay_buffer does
+        model.replay_buffer = buffer  # type: ignore[attr-defined]
+        register_origin(buffer, checkpoint.path.parent, manifest, state["num_timesteps"] // model.n_envs)
+    elif (checkpoint.path / REPLAY_BUFFER_FILE).exists():
+        expected = manifest.get("sha256", {}).get(REPLAY_BUFFER_FILE)
+        if expected is not None and sha256_file(checkpoint.path / REPLAY_BUFFER_FILE) != expected:
+            raise CorruptCheckpointError(
+                checkpoint.path, REPLAY_BUFFER_FILE, "does not match its SHA-256 checksum in the manifest"
+            )
         model.load_replay_buffer(checkpoint.path / REPLAY_BUFFER_FILE)  # type: ignore[attr-defined]
+    if "replay_buffer" in manifest or (checkpoint.path / REPLAY_BUFFER_FILE).exists():
         n_envs = model.replay_buffer.n_envs  # type: ignore[attr-defined]
         if n_envs != model.n_envs:
             raise ValueError(
@@ -107,7 +176,7 @@ def load_checkpoint(
             )
     callbacks = callback_tree(callback)
     _restore_callbacks(callbacks, state["callbacks"], checkpoint.path)
-    _restore_vec_normalize(model, checkpoint)
+    _restore_vec_normalize(model, checkpoint, files)
     n_eval = sum(isinstance(c, EvalCallback) for c in callbacks)
     restart_episodes(model, episode_seeds(state["seed"], state["num_timesteps"], n_eval), callbacks)
     set_rng_states(model, state["rng"])

@@ -1,13 +1,20 @@
 """Ray as the sweep's engine: one Ray task per run, each running one ``sb3-vsimba train`` process.
 
 Ray places the tasks by their resources (CPUs, a GPU fraction, memory), so a node never holds more runs than
-its cores, GPUs and RAM do; it retries a task whose process or worker died (``max_retries``, with
-``retry_exceptions`` for a ``train`` that exits with an error). Each attempt continues from the run's newest
-checkpoint through ``train --resume``. The train process gets the kernel's parent-death signal, so killing the
-Ray worker (or losing it) also kills the run, and its own session, so the terminal's Ctrl-C reaches only the
-driver, which then cancels the tasks.
+its cores, GPUs and RAM do; it retries a task whose process, worker or node died (``max_retries``, with
+``retry_exceptions`` for a ``train`` that exits with an error), on any node that has the resources. Each attempt
+continues from the run's newest checkpoint through ``train --resume``. A preempted ``train`` (one that exits with
+:data:`~sb3_vsimba.checkpoints.preemption.PREEMPTED_EXIT_CODE` after its checkpoint, or that ``SIGTERM`` /
+``SIGUSR1`` killed before it could write one) is not a failure: its task returns, and the driver submits the run
+again with the retries it has left (Ray's and Slurm's convention: preemption does not count against
+``--max-failures``). A run is done only when its final model has reached the run's agent steps: rl-zoo saves
+the model of an interrupted ``train`` (``SIGINT``) and exits with status 0.
+
+The train process gets the kernel's parent-death signal, so killing the Ray worker (or losing its node) also kills
+the run, and its own session, so the terminal's Ctrl-C reaches only the driver, which then cancels the tasks.
 """
 
+import json
 import math
 import os
 import platform
@@ -18,12 +25,15 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+import zipfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from sb3_vsimba.buffers import GPU_SHARE_ENV
+from sb3_vsimba.checkpoints.preemption import PREEMPTED_EXIT_CODE, PREEMPTION_SIGNALS
 from sb3_vsimba.sweep.grid import PROCESS_MARGIN, RunSpec, describe, format_bytes, parse_bytes, plan_runs
 from sb3_vsimba.sweep.state import (
     DONE_FILE,
@@ -79,14 +89,56 @@ def _ray() -> Any:
     return ray
 
 
-def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, Any]:
+def train_environment(threads: int, gpus: float) -> dict[str, str]:
+    """The environment variables of a run's ``train`` process.
+
+    :param threads: torch / OpenMP / BLAS threads (its CPU share)
+    :param gpus: its GPU share: 0 hides the CUDA devices; a fraction sets :data:`~sb3_vsimba.buffers.GPU_SHARE_ENV`,
+        so that ``storage_device="auto"`` plans for that share of the GPU's memory, not for what is free when the
+        runs that share the GPU start together
+    """
+    env = {**os.environ, **dict.fromkeys(THREAD_VARIABLES, str(threads))}
+    env.setdefault("MUJOCO_GL", "egl")
+    env.pop(GPU_SHARE_ENV, None)
+    if gpus <= 0:
+        env["CUDA_VISIBLE_DEVICES"] = ""
+    elif gpus < 1:
+        env[GPU_SHARE_ENV] = repr(float(gpus))
+    return env
+
+
+def saved_steps(model_path: Path) -> int | None:
+    """``num_timesteps`` of the SB3 model saved in ``model_path`` (``None``: no readable model there).
+
+    Read from the ``data`` entry of the zip, the JSON that SB3's ``save`` writes the counters into, so that nothing
+    of the model is unpickled or loaded.
+    """
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            return int(json.loads(archive.read("data"))["num_timesteps"])
+    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def _node_id() -> str | None:
+    """The Ray node this runs on (``None`` outside Ray: a direct call of :func:`train_task`)."""
+    try:
+        import ray
+    except ImportError:
+        return None
+    return ray.get_runtime_context().get_node_id() if ray.is_initialized() else None
+
+
+def train_task(run: dict[str, Any], threads: int, gpus: float) -> dict[str, Any]:
     """One attempt at a run (the body of its Ray task): ``train``, or ``train --resume`` from its newest checkpoint.
 
     :param run: the run (:meth:`RunSpec.to_dict`)
     :param threads: torch / OpenMP / BLAS threads (its CPU share)
-    :param use_gpu: whether it has a GPU share (without one, CUDA devices are hidden from it)
-    :return: the attempt's number and the steps it resumed from
-    :raises RunFailed: when ``train`` exits with an error or is killed, with its last log lines
+    :param gpus: its GPU share (0: CUDA devices are hidden from it), see :func:`train_environment`
+    :return: the attempt's number, the steps it resumed from and whether it was preempted (then the run is
+        ``preempted`` and not done: the driver submits it again)
+    :raises RunFailed: when ``train`` exits with an error, is killed, or ends before the run's agent steps, with its
+        last log lines
     """
     folder, run_dir = Path(run["folder"]), Path(run["run_dir"])
     attempt = int(read_json(folder / RUN_FILE).get("attempts", 0)) + 1
@@ -98,10 +150,6 @@ def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, An
         # Killed before its first checkpoint: start again; rl-zoo would put a new run beside the partial one.
         for path in (run_dir, folder / "tb"):
             shutil.rmtree(path, ignore_errors=True)
-    env = {**os.environ, **dict.fromkeys(THREAD_VARIABLES, str(threads))}
-    env.setdefault("MUJOCO_GL", "egl")
-    if not use_gpu:
-        env["CUDA_VISIBLE_DEVICES"] = ""
     folder.mkdir(parents=True, exist_ok=True)
     with (folder / LOG_FILE).open("ab") as log:
         header = f"\n=== attempt {attempt} on {platform.node()}, {time.ctime()}: sb3-vsimba train {shlex.join(args)}\n"
@@ -112,7 +160,7 @@ def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, An
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=env,
+            env=train_environment(threads, gpus),
             start_new_session=True,
         )
         update_state(
@@ -122,6 +170,7 @@ def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, An
             pid=process.pid,
             worker_pid=os.getpid(),
             host=platform.node(),
+            node_id=_node_id(),
             started_at=time.time(),
             start_steps=resumed_from or 0,
             error=None,
@@ -132,17 +181,27 @@ def train_task(run: dict[str, Any], threads: int, use_gpu: bool) -> dict[str, An
             if process.poll() is None:
                 process.kill()
                 process.wait()
+    if code == PREEMPTED_EXIT_CODE or -code in PREEMPTION_SIGNALS:
+        preemptions = int(read_json(folder / RUN_FILE).get("preemptions", 0)) + 1
+        update_state(folder, state="preempted", preemptions=preemptions, error=None)
+        return {"attempt": attempt, "resumed_from": resumed_from, "preempted": True}
     final_model = run_dir / f"{run_dir.name.rsplit('_', 1)[0]}.zip"
-    if code != 0 or not final_model.is_file():
+    steps = saved_steps(final_model) if code == 0 else None
+    if code != 0 or steps is None or steps < run["n_timesteps"]:
         reason = f"exited with code {code}" if code >= 0 else f"was killed by {signal.Signals(-code).name}"
-        if code == 0:
+        if code == 0 and steps is None:
             reason = f"ended without writing {final_model.name}"
+        elif code == 0:
+            reason = (
+                f"exited with code 0 at {steps} of {run['n_timesteps']} agent steps (an interrupted train saves its "
+                "model and exits 0)"
+            )
         error = f"attempt {attempt}: train {reason}"
         update_state(folder, state="queued", error=error)
         raise RunFailed(error + "; its last lines:\n" + "\n".join(log_tail(folder)))
     write_json(folder / DONE_FILE, {"finished_at": time.time(), "attempts": attempt, "host": platform.node()})
     update_state(folder, state="done", error=None)
-    return {"attempt": attempt, "resumed_from": resumed_from}
+    return {"attempt": attempt, "resumed_from": resumed_from, "preempted": False}
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
@@ -321,12 +380,20 @@ def run_sweep(
         return result
     ray = _ray()
     connect(address)
-    pending: dict[Any, RunSpec] = {}
+    pending: dict[Any, _Task] = {}
     try:
         gpus = gpus_per_run if gpus_per_run is not None else float(ray.cluster_resources().get("GPU", 0) > 0)
         memories = {run.key: memory or run.replay_bytes + PROCESS_MARGIN for run in todo}
         check_resources(cpus_per_run, gpus, max(memories.values()))
         remote = ray.remote(train_task)
+
+        def submit(run: RunSpec, retries: int) -> None:
+            options = dict(num_cpus=cpus_per_run, num_gpus=gpus, memory=memories[run.key], name=run.key)
+            ref = remote.options(**options, max_retries=retries, retry_exceptions=True).remote(
+                run.to_dict(), threads, gpus
+            )
+            pending[ref] = _Task(run, retries, int(read_json(run.folder / RUN_FILE).get("attempts", 0)))
+
         for run in todo:
             update_state(
                 run.folder,
@@ -336,25 +403,22 @@ def run_sweep(
                 train_args=list(run.train_args),
                 state="queued",
                 attempts=0,
+                preemptions=0,
                 error=None,
             )
-            options = dict(num_cpus=cpus_per_run, num_gpus=gpus, memory=memories[run.key], name=run.key)
-            ref = remote.options(**options, max_retries=max_failures, retry_exceptions=True).remote(
-                run.to_dict(), threads, gpus > 0
-            )
-            pending[ref] = run
+            submit(run, max_failures)
             result.started.append(run.key)
         print(
             f"Started {len(todo)} runs on Ray ({cpus_per_run:g} CPU, {gpus:g} GPU per run); status every "
             f"{status_interval:g} s, `sb3-vsimba sweep --status {storage}` from another shell"
         )
-        _drive(ray, pending, runs, status_interval)
+        _drive(ray, pending, runs, status_interval, submit)
     except KeyboardInterrupt:
         result.interrupted = True
-        for ref, run in pending.items():
+        for ref, task in pending.items():
             ray.cancel(ref, force=True)
-            if not is_done(run.folder):
-                update_state(run.folder, state="stopped")
+            if not is_done(task.run.folder):
+                update_state(task.run.folder, state="stopped")
         print("\nStopped: the running runs keep their newest checkpoint; rerun the same command to continue them.")
     finally:
         ray.shutdown()
@@ -363,21 +427,42 @@ def run_sweep(
     return result
 
 
-def _drive(ray: Any, pending: dict[Any, RunSpec], runs: Sequence[RunSpec], interval: float) -> None:
-    """Wait for the tasks, record failures, and print the status of the unfinished runs every ``interval`` s."""
+@dataclass(frozen=True)
+class _Task:
+    """A submitted Ray task: its run, the retries Ray may spend on it, and the run's attempts before it."""
+
+    run: RunSpec
+    retries: int
+    attempts_before: int
+
+
+def _drive(
+    ray: Any,
+    pending: dict[Any, _Task],
+    runs: Sequence[RunSpec],
+    interval: float,
+    submit: Callable[[RunSpec, int], None],
+) -> None:
+    """Wait for the tasks, record failures, submit preempted runs again with the retries they have left, and print
+    the status of the unfinished runs every ``interval`` s."""
     last = time.monotonic()
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=min(interval, 1.0))
         for ref in ready:
-            run = pending.pop(ref)
+            task = pending.pop(ref)
             try:
-                ray.get(ref)
+                outcome = ray.get(ref)
             except Exception as error:  # any Ray error ends the run (its retries are spent)
-                update_state(run.folder, state="failed", error=_short_error(error))
+                update_state(task.run.folder, state="failed", error=_short_error(error))
+                continue
+            if outcome["preempted"]:
+                # The attempts of the task before its preempted one failed, each spending one of its retries.
+                failures = outcome["attempt"] - task.attempts_before - 1
+                submit(task.run, max(task.retries - failures, 0))
         if time.monotonic() - last >= interval and pending:
             last = time.monotonic()
             statuses = [run_status(run.to_dict()) for run in runs]
-            print(status_table(statuses, log_lines=0, states=("running", "failed")), flush=True)
+            print(status_table(statuses, log_lines=0, states=("running", "preempted", "failed")), flush=True)
 
 
 def _local_gpus() -> int:

@@ -5,7 +5,8 @@ and a later ``--status`` read the same files::
 
     <storage>/sweep.json                               the grid: every run's key and train arguments
     <storage>/runs/<variant>/<env>/seed_<s>/           the run's ``-f`` folder
-        sweep_run.json                                 its state: queued, running, failed, stopped (attempts, pid)
+        sweep_run.json                                 its state: queued, running, preempted, failed, stopped
+                                                       (attempts, preemptions, pid, host, Ray node)
         done.json                                      the completion marker: written once the run has finished
         train.log                                      the ``train`` output of every attempt
         <algo>/<env>_1/                                rl-zoo's run folder (evaluations, checkpoints, models)
@@ -36,8 +37,9 @@ DONE_FILE = "done.json"
 #: A run's ``train`` output, in its ``-f`` folder.
 LOG_FILE = "train.log"
 
-#: The states of a run, in the order of the summary.
-STATES: tuple[str, ...] = ("queued", "running", "done", "failed", "stopped")
+#: The states of a run, in the order of the summary. ``preempted``: its ``train`` stopped on a preemption signal
+#: (or was killed by one) and the run waits to be started again; not a failure.
+STATES: tuple[str, ...] = ("queued", "running", "done", "failed", "stopped", "preempted")
 
 _CHECKPOINT = re.compile(r"^checkpoint_(\d+)_steps$")
 _RESUMED_MONITOR = re.compile(r"^monitor_resumed_at_(\d+)$")
@@ -158,8 +160,9 @@ class RunStatus:
 
     :param key: the run's name ``<variant>/<env>/seed_<s>``
     :param folder: its ``-f`` folder
-    :param state: ``queued``, ``running``, ``done``, ``failed`` or ``stopped``
+    :param state: one of :data:`STATES`
     :param attempts: attempts started in the latest sweep invocation
+    :param preemptions: how many of them were preempted (not failures)
     :param n_timesteps: agent steps of the whole run
     :param action_repeat: simulator steps per agent step
     :param progress: how far it is
@@ -172,6 +175,7 @@ class RunStatus:
     folder: Path
     state: str
     attempts: int
+    preemptions: int
     n_timesteps: int
     action_repeat: int
     progress: Progress
@@ -204,6 +208,7 @@ def run_status(run: dict[str, Any], now: float | None = None) -> RunStatus:
         folder=folder,
         state=name,
         attempts=int(state.get("attempts", 0)),
+        preemptions=int(state.get("preemptions", 0)),
         n_timesteps=int(run["n_timesteps"]),
         action_repeat=int(run["action_repeat"]),
         progress=progress,
@@ -240,7 +245,7 @@ def sweep_eta(statuses: Sequence[RunStatus]) -> float | None:
     left = sum(
         max(status.n_timesteps - status.progress.steps, 0)
         for status in statuses
-        if status.state in ("queued", "running")
+        if status.state in ("queued", "running", "preempted")
     )
     if not rates:
         return None
@@ -251,8 +256,9 @@ def summary(statuses: Sequence[RunStatus]) -> str:
     """``"8 runs: 2 queued, 2 running, 4 done, 0 failed; ETA 3m10s"``."""
     counts = {name: sum(status.state == name for status in statuses) for name in STATES}
     text = f"{len(statuses)} runs: " + ", ".join(f"{counts[name]} {name}" for name in STATES[:4])
-    if counts["stopped"]:
-        text += f", {counts['stopped']} stopped"
+    for name in STATES[4:]:
+        if counts[name]:
+            text += f", {counts[name]} {name}"
     return f"{text}; ETA {_duration(sweep_eta(statuses))}"
 
 
@@ -272,7 +278,7 @@ def status_table(statuses: Sequence[RunStatus], log_lines: int = 10, states: Seq
             (
                 status.key,
                 status.state,
-                str(status.attempts),
+                f"{status.attempts} ({status.preemptions} preempted)" if status.preemptions else str(status.attempts),
                 f"{progress.steps}/{status.n_timesteps}",
                 str(progress.steps * status.action_repeat),
                 evaluation,

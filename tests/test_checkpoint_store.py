@@ -1,0 +1,283 @@
+"""Incremental replay checkpoints (docs/guide/checkpoints.md): the chunks rebuild the buffer bitwise as its full
+pickle, each checkpoint writes only the rows added since the previous one, the background writer never races an add,
+damaged checkpoints are skipped for the previous one, a full disk stops training with one line and leaves the
+previous checkpoints intact, and checkpoints of today's full-pickle layout still resume."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.vec_env import DummyVecEnv
+from test_checkpoints import StopAt, assert_same, buffer_data, evaluations, make_env, make_model, snapshot, train_run
+
+from sb3_vsimba.buffers import MemoryEfficientNStepReplayBuffer
+from sb3_vsimba.checkpoints import (
+    InsufficientDiskSpaceError,
+    ResumableCheckpointCallback,
+    find_checkpoints,
+    latest_checkpoint,
+    load_checkpoint,
+    read_replay_buffer,
+    store,
+)
+
+pytestmark = [
+    pytest.mark.usefixtures("one_torch_thread"),
+    pytest.mark.filterwarnings("ignore:FrameStackReplayBuffer. episodes are short"),
+    pytest.mark.filterwarnings("ignore:The run had callbacks"),
+]
+
+
+class RecordingPickles(ResumableCheckpointCallback):
+    """Pickles the live buffer with ``save_replay_buffer`` right after each snapshot, while the writer thread writes
+    the checkpoint: the reference that the chunks must rebuild."""
+
+    def save_checkpoint(self, block: bool = True) -> Path:
+        path = super().save_checkpoint(block)
+        self.model.save_replay_buffer(self.save_path.parent / f"pickle-{path.name}.pkl")
+        return path
+
+
+def new_chunks(checkpoints: list[Any], ring: str) -> list[int]:
+    """Rows of ``ring`` in the chunks that each checkpoint wrote (those the previous one does not name)."""
+    rows, seen = [], set()
+    for checkpoint in checkpoints:
+        names = set(checkpoint.manifest["chunks"]) - seen
+        seen |= set(checkpoint.manifest["chunks"])
+        rows.append(
+            sum(
+                int(n.split("-")[2]) - int(n.split("-")[1]) for n in names if n.startswith(f"{store.CHUNK_DIR}/{ring}-")
+            )
+        )
+    return rows
+
+
+def digest(paths: list[Path]) -> dict[str, str]:
+    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+
+def checkpoint_files(checkpoint: Any) -> list[Path]:
+    return sorted(checkpoint.path.iterdir()) + [
+        checkpoint.path.parent / name for name in checkpoint.manifest.get("chunks", {})
+    ]
+
+
+def pendulums(n_envs: int) -> DummyVecEnv:
+    return DummyVecEnv([lambda: gym.make("Pendulum-v1", max_episode_steps=25) for _ in range(n_envs)])
+
+
+def frame_stack_model() -> Any:
+    return make_model(make_env(), buffer_size=40)
+
+
+def frame_stack_tensor_model() -> Any:
+    """Frames in torch tensors (``storage_device``), as on a GPU; here on the CPU."""
+    return make_model(make_env(), buffer_size=40, replay_buffer_kwargs=dict(storage_device="cpu"))
+
+
+def sb3_model() -> Any:
+    return SAC(
+        "MlpPolicy",
+        pendulums(2),
+        buffer_size=80,  # 40 rows of 2 envs
+        learning_starts=20,
+        batch_size=8,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=1,
+    )
+
+
+def memory_efficient_model() -> Any:
+    return SAC(
+        "MlpPolicy",
+        pendulums(1),
+        buffer_size=40,
+        learning_starts=20,
+        batch_size=8,
+        policy_kwargs=dict(net_arch=[8]),
+        optimize_memory_usage=True,
+        replay_buffer_class=MemoryEfficientNStepReplayBuffer,
+        replay_buffer_kwargs=dict(handle_timeout_termination=False, n_steps=3),
+        seed=2,
+    )
+
+
+@pytest.mark.parametrize(
+    "build, background",
+    [(frame_stack_model, False), (frame_stack_tensor_model, True), (sb3_model, True), (memory_efficient_model, True)],
+    ids=["frame-stack", "frame-stack-tensors-background", "sb3-replay-buffer", "memory-efficient-n-step"],
+)
+def test_chunks_rebuild_the_full_pickle_bitwise_and_hold_only_the_added_rows(tmp_path, monkeypatch, build, background):
+    blocked = []
+    if background:
+        # Every array written from the live buffer in chunks of a few rows, slowly: the buffer (40 slots, a checkpoint
+        # every 30 adds) wraps onto rows still being written unless the adds are held back.
+        monkeypatch.setattr(store, "COPY_BYTES", 0)
+        monkeypatch.setattr(store, "CHUNK_BYTES", 4096)
+        write_file = store.write_file
+        monkeypatch.setattr(store, "write_file", lambda path, data: (time.sleep(0.05), write_file(path, data))[1])
+        wait_for_adds = store.ReplaySnapshot.wait_for_adds
+
+        def timed(self: Any, adds: int) -> None:
+            start = time.perf_counter()
+            wait_for_adds(self, adds)
+            blocked.append(time.perf_counter() - start)
+
+        monkeypatch.setattr(store.ReplaySnapshot, "wait_for_adds", timed)
+    model = build()
+    callback = RecordingPickles(30 * model.n_envs, tmp_path / "checkpoints", keep_last=3, episode_end_wait=0)
+    model.learn(200 * model.n_envs, callback=callback)
+    checkpoints = find_checkpoints(tmp_path / "checkpoints")
+    assert [c.num_timesteps // model.n_envs for c in checkpoints] == [120, 150, 180]
+    for checkpoint in checkpoints:
+        rebuilt = read_replay_buffer(checkpoint.path)
+        assert_same(buffer_data(rebuilt), buffer_data(load_from_pkl(tmp_path / f"pickle-{checkpoint.path.name}.pkl")))
+        assert checkpoint.manifest["format_version"] == 2 and set(checkpoint.manifest["sha256"]) == set(
+            checkpoint.manifest["files"]
+        )
+    # Only the chunks that the kept checkpoints name are left.
+    named = {name for c in checkpoints for name in c.manifest["chunks"]}
+    assert {f"{store.CHUNK_DIR}/{p.name}" for p in (tmp_path / "checkpoints" / store.CHUNK_DIR).iterdir()} == named
+    if background:
+        # Each checkpoint wrote the rows of the 30 adds since the previous one, plus the rows beside the head.
+        ring = "frames" if build is frame_stack_tensor_model else "actions"
+        margin = 0 if ring == "frames" else 2
+        assert new_chunks(checkpoints, ring)[1:] == [30 + margin, 30 + margin]
+        assert max(blocked) > 0.005, "the slow writer never held an add back: the wrap guard was not exercised"
+
+
+def test_a_resumed_run_writes_only_what_it_adds_and_a_non_blocking_save_completes_on_wait(tmp_path, monkeypatch):
+    model = make_model(make_env(), buffer_size=200)
+    model.learn(100, callback=[ResumableCheckpointCallback(30, tmp_path, keep_last=3, episode_end_wait=0), StopAt(100)])
+    assert latest_checkpoint(tmp_path).num_timesteps == 90
+    resumed, _ = load_checkpoint(tmp_path, make_env())
+    callback = ResumableCheckpointCallback(30, tmp_path, keep_last=3, episode_end_wait=0)
+    resumed.learn(31, callback=callback, reset_num_timesteps=False)
+    first_after_resume = find_checkpoints(tmp_path)[-1]
+    assert first_after_resume.num_timesteps == 120
+    assert new_chunks(find_checkpoints(tmp_path), "frames")[-1] == 30  # not the whole buffer again
+
+    write_file = store.write_file
+    monkeypatch.setattr(store, "write_file", lambda path, data: (time.sleep(0.05), write_file(path, data))[1])
+    pending = callback.save_checkpoint(block=False)
+    assert not pending.exists() and latest_checkpoint(tmp_path) == first_after_resume
+    assert callback.wait() == pending and latest_checkpoint(tmp_path).path == pending
+    assert callback.wait() is None
+
+
+def test_today_s_full_pickle_checkpoints_still_resume_bitwise(tmp_path):
+    total, crash = 140, 110
+    reference, _ = train_run(tmp_path / "ref", total)
+    train_run(tmp_path / "run", total, stop_at=crash, incremental=False)
+    newest = latest_checkpoint(tmp_path / "run" / "checkpoints")
+    # The layout the package wrote before checksums and chunks: format 1, sizes only, replay_buffer.pkl.
+    manifest = json.loads((newest.path / "manifest.json").read_text())
+    assert "replay_buffer.pkl" in manifest["files"] and "chunks" not in manifest
+    del manifest["sha256"]
+    manifest["format_version"] = 1
+    (newest.path / "manifest.json").write_text(json.dumps(manifest))
+    resumed, _ = train_run(tmp_path / "run", total, resumed=True)
+    assert_same(snapshot(resumed), snapshot(reference))
+    assert_same(evaluations(tmp_path / "run"), evaluations(tmp_path / "ref"))
+
+
+def test_a_damaged_newest_checkpoint_is_skipped_and_the_run_ends_bitwise(tmp_path):
+    total, crash = 170, 150
+    reference, _ = train_run(tmp_path / "ref", total)
+    train_run(tmp_path / "run", total, stop_at=crash)
+    folder = tmp_path / "run" / "checkpoints"
+    *_, previous, newest = find_checkpoints(folder)
+    # A block of a chunk only the newest names overwritten at the same size: sizes still match.
+    (chunk,) = [n for n in set(newest.manifest["chunks"]) - set(previous.manifest["chunks"]) if "frames-" in n][:1]
+    with open(folder / chunk, "r+b") as file:
+        file.seek(100)
+        block = file.read(64)
+        file.seek(100)
+        file.write(bytes(255 - b for b in block))
+    assert latest_checkpoint(folder) == newest  # sizes alone do not see it
+    with pytest.warns(UserWarning, match=rf"damaged checkpoint .*{newest.path.name}: {chunk} does not match its SHA"):
+        resumed, _ = train_run(tmp_path / "run", total, resumed=True)
+    assert_same(snapshot(resumed), snapshot(reference))
+    assert_same(evaluations(tmp_path / "run"), evaluations(tmp_path / "ref"))
+
+    # Every checkpoint's state file damaged at its size: none left, the error names the folder.
+    for checkpoint in find_checkpoints(folder):
+        path = checkpoint.path / "state.pkl"
+        path.write_bytes(bytes(255 - b for b in path.read_bytes()))
+    with (
+        pytest.warns(UserWarning, match="state.pkl does not match"),
+        pytest.raises(FileNotFoundError, match=rf"No intact checkpoint in {folder}"),
+    ):
+        load_checkpoint(folder, make_env())
+
+
+class Arm(BaseCallback):
+    """From step ``step`` on, every write of a checkpoint file fails with ``ENOSPC``; records the complete checkpoints'
+    bytes at that moment."""
+
+    def __init__(self, step: int, folder: Path) -> None:
+        super().__init__()
+        self.step, self.folder, self.armed, self.before = step, folder, False, {}
+
+    def _on_step(self) -> bool:
+        if not self.armed and self.num_timesteps >= self.step:
+            self.armed = True
+            self.before = digest([p for c in find_checkpoints(self.folder) for p in checkpoint_files(c)])
+        return True
+
+
+@pytest.mark.parametrize("incremental", [True, False], ids=["chunks", "full-pickle"])
+def test_a_full_disk_stops_training_with_one_line_and_keeps_the_previous_checkpoints(
+    tmp_path, monkeypatch, incremental
+):
+    folder = tmp_path / "checkpoints"
+    arm = Arm(50, folder)
+
+    def full(*args: Any, **kwargs: Any) -> Any:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    write_file, hashing_write = store.write_file, store.HashingWriter.write
+    monkeypatch.setattr(store, "write_file", lambda *a: full() if arm.armed else write_file(*a))
+    monkeypatch.setattr(store.HashingWriter, "write", lambda self, d: full() if arm.armed else hashing_write(self, d))
+    model = make_model(make_env())
+    callback = ResumableCheckpointCallback(20, folder, keep_last=2, episode_end_wait=0, incremental=incremental)
+    with pytest.raises(InsufficientDiskSpaceError) as error:
+        model.learn(100, callback=[callback, arm])
+    message = str(error.value)
+    assert "\n" not in message and "checkpoint_60_steps was not written" in message
+    assert "checkpoint_40_steps, is intact" in message and str(folder) in message and "keep_last" in message
+    assert model.num_timesteps <= 62  # stopped at the checkpoint (or the next step, for the background writer)
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [20, 40]
+    assert not list(folder.glob(".tmp-*"))
+    kept = find_checkpoints(folder)
+    assert digest([p for c in kept for p in checkpoint_files(c)]) == arm.before
+    if incremental:  # no partial chunk left behind
+        named = {name for c in kept for name in c.manifest["chunks"]}
+        assert {f"{store.CHUNK_DIR}/{p.name}" for p in (folder / store.CHUNK_DIR).iterdir()} == named
+    monkeypatch.undo()
+    resumed, state = load_checkpoint(folder, make_env())
+    assert state["num_timesteps"] == resumed.num_timesteps == 40
+
+
+def test_rotation_keeps_the_disk_near_one_buffer(tmp_path):
+    """K=2 kept checkpoints of a full buffer take one buffer plus the rows the newest overwrote (plus the models)."""
+    model = make_model(make_env(), buffer_size=200, learning_starts=400)  # no updates: the buffer is what counts
+    callback = ResumableCheckpointCallback(20, tmp_path, keep_last=2, episode_end_wait=0)
+    model.learn(400, callback=callback)
+    model.save_replay_buffer(tmp_path / "full.pkl")
+    chunks = sum(p.stat().st_size for p in (tmp_path / store.CHUNK_DIR).iterdir())
+    full = (tmp_path / "full.pkl").stat().st_size
+    # The buffer holds 200 of 203 frame rows plus the episode starts; the rows of the 20 adds between the two
+    # checkpoints are kept twice: 1.1x.
+    assert chunks <= 1.12 * full
+    assert len(find_checkpoints(tmp_path)) == 2

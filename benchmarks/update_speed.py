@@ -1,5 +1,5 @@
 """
-The time of one batch-256 gradient step of V-Simba beside DrQ-v2, SB3's SAC and a bare PyTorch loop (issue 6).
+The time of one batch-256 gradient step of V-Simba beside DrQ-v2, SB3's SAC and a bare PyTorch loop.
 
 Four updates on ``(9, 84, 84)`` uint8 frame stacks with 6-d actions, in one process:
 
@@ -118,7 +118,7 @@ class BareVSimbaUpdate:
         gen = th.Generator().manual_seed(seed)
         th.manual_seed(seed)
         obs_space = spaces.Box(0, 255, (N_STACK * FRAME[0], *FRAME[1:]), np.uint8)
-        self.encoder = VSimbaEncoder(obs_space).to(device)
+        self.encoder = VSimbaEncoder(obs_space, input_normalization="channel").to(device)  # as on the paper's envs
         self.actor_trunk = ResidualMLP(self.encoder.features_dim, 128, 1)
         self.mu, self.log_std = nn.Linear(128, ACTION_DIM), nn.Linear(128, ACTION_DIM)
         self.actor = nn.ModuleList([self.actor_trunk, self.mu, self.log_std]).to(device)
@@ -204,7 +204,11 @@ def build(
     updates: dict[str, Callable[[], None]] = {}
     for key in variants:
         if key == "a":
-            _, updates[key] = sb3_update(VSimbaSAC, "CnnPolicy", fill, device, seed, compile=compile_a, **buffer)
+            # The paper's envs' input normalisation (this synthetic env would get "frame": docs/recipe.md, Encoder).
+            paper = {"policy_kwargs": {"input_normalization": "channel"}}
+            _, updates[key] = sb3_update(
+                VSimbaSAC, "CnnPolicy", fill, device, seed, compile=compile_a, **buffer, **paper
+            )
         elif key == "b":
             _, updates[key] = sb3_update(VSimbaSAC, DrQv2Policy, fill, device, seed, **buffer)
         elif key == "c":

@@ -47,7 +47,7 @@ CRITIC_TYPES = ("categorical", "mse")
 class UnscaledPixels:
     """Mixin for SB3 models: uint8 image batches go to features extractors that scale them themselves
     (``scales_uint8_images``, as :class:`~sb3_vsimba.torch_layers.VSimbaEncoder`) without SB3's ``float() / 255``,
-    two passes over the largest tensors of an update (issue 6); anything else gets SB3's preprocessing."""
+    two passes over the largest tensors of an update; anything else gets SB3's preprocessing."""
 
     normalize_images: bool
 
@@ -252,7 +252,8 @@ class CriticHead(nn.Module):
     :param num_blocks: residual blocks (2, paper Table 2)
     :param action_embed_dim: action embedding width (128, paper Table 2)
     :param use_layer_norm: keep the LayerNorms (Table 1 (a))
-    :param input_normalization: keep the action embedding's LayerNorm (Table 1 (b))
+    :param input_normalization: keep the action embedding's LayerNorm unless ``False`` (Table 1 (b)); the image
+        input normalisation's names (``"auto"``, ``"frame"``, ...) keep it too
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep the skip connections (Table 1 (d))
     :param activation_fn: the trunk's activation (ReLU)
@@ -267,7 +268,7 @@ class CriticHead(nn.Module):
         num_blocks: int = 2,
         action_embed_dim: int = 128,
         use_layer_norm: bool = True,
-        input_normalization: bool = True,
+        input_normalization: bool | str = True,
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         activation_fn: type[nn.Module] = nn.ReLU,
@@ -275,7 +276,7 @@ class CriticHead(nn.Module):
         super().__init__()
         self.action_embed = nn.Sequential(
             nn.Linear(action_dim + 1, action_embed_dim),
-            make_layer_norm(action_embed_dim, use_layer_norm and input_normalization, layer_norm_affine),
+            make_layer_norm(action_embed_dim, use_layer_norm and input_normalization is not False, layer_norm_affine),
         )
         self.trunk = ResidualMLP(
             features_dim + action_embed_dim,
@@ -465,6 +466,34 @@ def share_running_statistics(target: nn.Module, source: nn.Module) -> None:
             setattr(target.get_submodule(parent), attribute, module)
 
 
+def check_extractor_kwargs(
+    policy_name: str, extractor_class: type[BaseFeaturesExtractor], extractor_kwargs: dict[str, Any] | None
+) -> None:
+    """Refuse ``features_extractor_kwargs`` that the extractor's constructor does not take, with a message naming the
+    policy, the keyword and the ones it takes (instead of a bare ``TypeError`` from deep inside the policy's build).
+
+    :param policy_name: the policy, for the message
+    :param extractor_class: the features extractor class
+    :param extractor_kwargs: the user's ``features_extractor_kwargs``
+    :raises InvalidValueError: for a keyword the extractor does not take
+    """
+    parameters = inspect.signature(extractor_class).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return  # it forwards them itself (VSimbaCombinedExtractor to its encoders) and checks them there
+    taken = [name for name in parameters if name != "observation_space"]
+    for name in extractor_kwargs or {}:
+        if name not in taken:
+            raise InvalidValueError(
+                f"{policy_name}: features_extractor_kwargs={extractor_kwargs!r} has {name!r}, which "
+                f"{extractor_class.__name__} does not take: drop it. Its keywords: {', '.join(taken) or 'none'}."
+                + (
+                    " Its width follows from the observations (as SB3's FlattenExtractor)."
+                    if name == "features_dim"
+                    else ""
+                )
+            )
+
+
 #: Keyword arguments of the policy that also configure the features extractor when it accepts them.
 _SHARED_ABLATIONS = ("use_layer_norm", "input_normalization", "layer_norm_affine", "use_residual")
 
@@ -494,7 +523,12 @@ class VSimbaPolicy(BasePolicy):
     :param v_min: lower bound of the support (-5)
     :param v_max: upper bound of the support (5)
     :param use_layer_norm: keep all LayerNorms (Table 1 (a))
-    :param input_normalization: keep the image-input and action-input LayerNorms (Table 1 (b))
+    :param input_normalization: the image input normalisation
+        (:func:`~sb3_vsimba.torch_layers.image_input_normalization`: ``"auto"``, ``"channel"``, ``"shift"``,
+        ``"frame"``, ``True`` = ``"channel"``); ``False`` removes the image-input and action-input LayerNorms and the
+        state normalisation (Table 1 (b)). ``"auto"`` keeps brightness (``"frame"``) unless ``VSimbaSAC`` resolved it
+        for the paper's envs (``"channel"``); policies without an image encoder take only ``"auto"``, ``True`` and
+        ``False``
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep all skip connections (Table 1 (d))
     :param features_extractor_class: the shared extractor (``VSimbaEncoder`` for ``CnnPolicy``)
@@ -539,7 +573,7 @@ class VSimbaPolicy(BasePolicy):
         v_min: float = -5.0,
         v_max: float = 5.0,
         use_layer_norm: bool = True,
-        input_normalization: bool = True,
+        input_normalization: bool | str = "auto",
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         features_extractor_class: type[BaseFeaturesExtractor] = VSimbaEncoder,
@@ -593,6 +627,15 @@ class VSimbaPolicy(BasePolicy):
             use_residual=use_residual,
         )
         accepted = inspect.signature(features_extractor_class).parameters
+        check_extractor_kwargs(type(self).__name__, features_extractor_class, features_extractor_kwargs)
+        if critic_type == "mse":
+            for name, value, default in (("n_atoms", n_atoms, 101), ("v_min", v_min, -5.0), ("v_max", v_max, 5.0)):
+                if value != default:
+                    raise InvalidValueError(
+                        f"{type(self).__name__}: {name}={value!r} configures the categorical critic's return support, "
+                        "which the scalar critic_type='mse' (Table 1 (f)) does not have: drop it, or pass "
+                        "critic_type='categorical'."
+                    )
         extractor_kwargs = {k: v for k, v in self.ablations.items() if k in accepted}
         if "normalized_image" in accepted:
             extractor_kwargs["normalized_image"] = not normalize_images

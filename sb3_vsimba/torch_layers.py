@@ -8,7 +8,7 @@ the textbook way (NCHW, ``permute`` + ``contiguous`` around every LayerNorm) the
 time copying feature maps.
 
 The input end, where the maps are largest (``(B, 9, 84, 84)``), computes the same function with fewer passes
-over them (issue 6; ``tests/test_fast_path.py`` checks it against the textbook encoder):
+over them (``tests/test_fast_path.py`` checks it against the textbook encoder):
 
 - a LayerNorm ignores a constant shift and turns a scale into its epsilon, so
   ``LN(x / 255 - 0.5; eps) = LN(x; 255^2 eps)``: uint8 pixels are normalised as they are, without the
@@ -70,6 +70,10 @@ class ChannelLayerNorm(nn.Module):
     On a ``channels_last`` input the NHWC permutation is a free view, so the normalisation runs without
     copying the map; the output is ``channels_last`` as well.
 
+    As the encoder's input normalisation (``input_normalization="channel"``, the public port's) it keeps hue and
+    the differences between stacked frames, but maps every pixel whose channels are equal (gray, white, black, any
+    single-channel image) to one value: such content is invisible behind it (docs/recipe.md, Encoder).
+
     :param num_channels: number of channels ``C``
     :param affine: learnable per-channel scale and bias
     :param eps: numerical epsilon (1e-6, docs/recipe.md, Encoder)
@@ -79,8 +83,165 @@ class ChannelLayerNorm(nn.Module):
         super().__init__()
         self.norm = nn.LayerNorm(num_channels, eps=eps, elementwise_affine=affine)
 
+    @property
+    def out_channels(self) -> int:
+        return self.norm.normalized_shape[0]
+
+    @property
+    def weight(self) -> nn.Parameter | None:
+        return self.norm.weight
+
+    @property
+    def bias(self) -> nn.Parameter | None:
+        return self.norm.bias
+
+    def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
+        """The normalisation of ``x / scale - offset`` before the affine, computed from ``x`` itself: a LayerNorm
+        ignores a shift and turns a scale into its epsilon, ``LN(x / s - o; eps) = LN(x; s^2 eps)``.
+
+        :param x: an ``(N, C, H, W)`` map (``channels_last`` for a copy-free view)
+        :param scale: the divisor of the input (255 for uint8 pixels)
+        :param offset: subtracted after the division (no effect here)
+        :return: the standardised map, ``channels_last`` when ``x`` is
+        """
+        eps = self.norm.eps * scale**2
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.norm.normalized_shape, eps=eps).permute(0, 3, 1, 2)
+
     def forward(self, x: th.Tensor) -> th.Tensor:
         return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+class ShiftChannelLayerNorm(nn.Module):
+    """The paper's shift-and-LayerNorm on images (paper, section 4.1, footnote; SimbaV2's "shift"): the constant
+    ``shift`` is appended to each pixel's channels, then a LayerNorm over the ``C + 1`` values; the output has
+    ``C + 1`` channels (``input_normalization="shift"``).
+
+    What it keeps: a LayerNorm of ``[x, c]`` depends only on the direction of ``x - c`` (the pixel's channels minus
+    the shift), not on its length. A coloured pixel's brightness moves that direction, so hue, saturation and their
+    brightness survive. A pixel whose channels are equal (gray, a single channel, a static gray pixel across stacked
+    frames) keeps only the sign of ``value - shift``; with the shift 3.0 and pixels scaled to ``[-0.5, 0.5]`` that sign
+    never changes, so such content is as invisible as behind :class:`ChannelLayerNorm`, except where ``|value -
+    shift|`` comes down to the epsilon (never, here).
+
+    :param num_channels: number of input channels ``C``
+    :param affine: learnable scale and bias of the ``C + 1`` outputs
+    :param shift: the appended constant (3.0, SimbaV2's), in the units of the scaled pixels (``x / 255 - 0.5``)
+    :param eps: numerical epsilon (1e-6, docs/recipe.md, Encoder)
+    """
+
+    def __init__(self, num_channels: int, affine: bool = True, shift: float = SHIFT_CONSTANT, eps: float = 1e-6):
+        super().__init__()
+        self.shift = shift
+        self.norm = nn.LayerNorm(num_channels + 1, eps=eps, elementwise_affine=affine)
+
+    @property
+    def out_channels(self) -> int:
+        return self.norm.normalized_shape[0]
+
+    @property
+    def weight(self) -> nn.Parameter | None:
+        return self.norm.weight
+
+    @property
+    def bias(self) -> nn.Parameter | None:
+        return self.norm.bias
+
+    def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
+        """The normalisation of ``[x / scale - offset, shift]`` before the affine, computed as that of
+        ``[x, scale * (shift + offset)]`` with epsilon ``scale^2 eps`` (the same value: a LayerNorm of ``a * y + b``
+        with epsilon ``a^2 eps`` is that of ``y``).
+
+        :param x: an ``(N, C, H, W)`` map (``channels_last`` for a copy-free view)
+        :param scale: the divisor of the input (255 for uint8 pixels)
+        :param offset: subtracted after the division (0.5 for pixels)
+        :return: the standardised ``(N, C + 1, H, W)`` map, ``channels_last``
+        """
+        hwc = x.permute(0, 2, 3, 1)
+        constant = hwc.new_full((*hwc.shape[:-1], 1), scale * (self.shift + offset))
+        eps = self.norm.eps * scale**2
+        return F.layer_norm(th.cat([hwc, constant], dim=-1), self.norm.normalized_shape, eps=eps).permute(0, 3, 1, 2)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        hwc = x.permute(0, 2, 3, 1)
+        return self.norm(th.cat([hwc, hwc.new_full((*hwc.shape[:-1], 1), self.shift)], dim=-1)).permute(0, 3, 1, 2)
+
+
+class FrameLayerNorm(nn.Module):
+    """LayerNorm over each sample's whole ``(C, H, W)`` input, with a learnable scale and bias per channel
+    (``GroupNorm`` with one group; ``input_normalization="frame"``).
+
+    It keeps brightness outright: a pixel is measured against the mean and spread of its whole frame stack, so a
+    white square on a black background, a gray arm on a gray table (of another gray) or a single-channel depth image
+    stay visible. Only an affine change of the whole observation (a global exposure and contrast) is normalised away.
+
+    :param num_channels: number of channels ``C``
+    :param affine: learnable per-channel scale and bias
+    :param eps: numerical epsilon (1e-6, as the channel LayerNorm's)
+    """
+
+    def __init__(self, num_channels: int, affine: bool = True, eps: float = 1e-6):
+        super().__init__()
+        self.norm = nn.GroupNorm(1, num_channels, eps=eps, affine=affine)
+
+    @property
+    def out_channels(self) -> int:
+        return self.norm.num_channels
+
+    @property
+    def weight(self) -> nn.Parameter | None:
+        return self.norm.weight
+
+    @property
+    def bias(self) -> nn.Parameter | None:
+        return self.norm.bias
+
+    def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
+        """The normalisation of ``x / scale - offset`` before the affine: that of ``x`` with epsilon
+        ``scale^2 eps``.
+
+        :param x: an ``(N, C, H, W)`` map
+        :param scale: the divisor of the input (255 for uint8 pixels)
+        :param offset: subtracted after the division (no effect here)
+        :return: the standardised map
+        """
+        return F.group_norm(x, 1, eps=self.norm.eps * scale**2)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.norm(x)
+
+
+#: The encoder's image input normalisations (``input_normalization``; docs/recipe.md, Encoder).
+IMAGE_INPUT_NORMALIZATIONS: dict[str, type[nn.Module]] = {
+    "channel": ChannelLayerNorm,
+    "shift": ShiftChannelLayerNorm,
+    "frame": FrameLayerNorm,
+}
+#: What ``input_normalization="auto"`` means where nothing tells the paper's envs apart (a policy or an encoder
+#: built on its own): the normalisation that keeps brightness. ``VSimbaSAC`` resolves ``"auto"`` to ``"channel"`` on
+#: the paper's envs (``vsimba/...`` ids), so their runs compute what the paper's port computes.
+AUTO_IMAGE_INPUT_NORMALIZATION = "frame"
+
+
+def image_input_normalization(value: bool | str) -> str | None:
+    """The encoder's input normalisation named by ``input_normalization``.
+
+    :param value: ``"channel"``, ``"shift"``, ``"frame"``, ``"auto"`` (:data:`AUTO_IMAGE_INPUT_NORMALIZATION`),
+        ``True`` (``"channel"``, what the encoder computed before the other choices existed) or ``False`` (none:
+        Table 1 (b))
+    :return: a key of :data:`IMAGE_INPUT_NORMALIZATIONS`, or ``None`` for no input normalisation
+    """
+    if value is True:
+        return "channel"
+    if value is False:
+        return None
+    if value == "auto":
+        return AUTO_IMAGE_INPUT_NORMALIZATION
+    if isinstance(value, str) and value in IMAGE_INPUT_NORMALIZATIONS:
+        return value
+    raise InvalidValueError(
+        f"input_normalization={value!r} is not an image input normalisation: pass 'auto' (the default), "
+        f"{', '.join(repr(k) for k in IMAGE_INPUT_NORMALIZATIONS)}, True (= 'channel') or False (none, Table 1 (b))."
+    )
 
 
 def make_channel_norm(num_channels: int, use_layer_norm: bool = True, affine: bool = True) -> nn.Module:
@@ -200,9 +361,15 @@ def padded_edges(size: int, out_size: int) -> list[slice]:
 class VSimbaEncoder(BaseFeaturesExtractor):
     """The V-Simba image encoder (paper, section 4.3 and Figure 3; docs/recipe.md, Encoder).
 
-    ``x / 255 - 0.5`` -> channel LayerNorm -> Conv3x3/2 (C -> 32) -> channel LayerNorm -> MaxPool 2x2/2 ->
+    ``x / 255 - 0.5`` -> input normalisation -> Conv3x3/2 (C -> 32) -> channel LayerNorm -> MaxPool 2x2/2 ->
     ``num_blocks`` x :class:`VSimbaConvBlock` -> flatten. For ``(9, 84, 84)`` input: 84 -> 42 -> 21 -> 10 -> 5,
     ``features_dim = 5 * 5 * 32 = 800``.
+
+    The input normalisation is one of :data:`IMAGE_INPUT_NORMALIZATIONS`: the public port's per-pixel channel
+    LayerNorm (``"channel"``: blind to gray content), the paper's shift-and-LayerNorm (``"shift"``: blind to gray
+    content too, see :class:`ShiftChannelLayerNorm`) or a LayerNorm over the whole frame stack (``"frame"``: keeps
+    brightness). ``"auto"`` is ``"frame"`` here; ``VSimbaSAC`` makes it ``"channel"`` on the paper's envs
+    (docs/recipe.md, Encoder).
 
     Accepts channel-first images of any channel count (a frame stack) whose height and width survive the
     downsampling: with the default two blocks, at least 15 pixels on each side (the output size is
@@ -218,7 +385,8 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     :param num_blocks: number of encoder blocks (2, paper Table 2)
     :param expansion: pointwise inverted-bottleneck expansion (4, paper section 4.3)
     :param use_layer_norm: keep all LayerNorms (Table 1 (a) "No Normalization Layers" sets False)
-    :param input_normalization: keep the input LayerNorm (Table 1 (b) "No Input Normalization" sets False)
+    :param input_normalization: the input normalisation: ``"auto"``, ``"channel"``, ``"shift"``, ``"frame"``, ``True``
+        (``"channel"``) or ``False`` (Table 1 (b) "No Input Normalization"); see :func:`image_input_normalization`
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c) sets False)
     :param use_residual: keep the blocks' skip connections (Table 1 (d) sets False)
     :param normalized_image: the observations are already scaled floats (set by the policy from
@@ -235,12 +403,13 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         num_blocks: int = 2,
         expansion: int = 4,
         use_layer_norm: bool = True,
-        input_normalization: bool = True,
+        input_normalization: bool | str = "auto",
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         normalized_image: bool = False,
         features_dim: int | None = None,
     ):
+        input_mode = image_input_normalization(input_normalization)
         check_image_space(observation_space, normalized_image)
         n_channels, height, width = observation_space.shape
         out_h, out_w = encoder_output_size(height, num_blocks), encoder_output_size(width, num_blocks)
@@ -256,9 +425,13 @@ class VSimbaEncoder(BaseFeaturesExtractor):
             raise InvalidValueError(f"VSimbaEncoder: features_dim must be a positive int or None, got {features_dim}.")
         super().__init__(observation_space, features_dim=features_dim or natural_dim)
         self.offset = 0.0 if normalized_image else 0.5
-        use_input_norm = use_layer_norm and input_normalization
-        self.input_norm = make_channel_norm(n_channels, use_input_norm, layer_norm_affine)
-        self.stem = nn.Conv2d(n_channels, hidden_channels, kernel_size=3, stride=2, padding=1)
+        #: The input normalisation in use (a key of :data:`IMAGE_INPUT_NORMALIZATIONS`), ``None`` without one.
+        self.input_normalization = input_mode if use_layer_norm else None
+        self.input_norm: nn.Module = nn.Identity()
+        if self.input_normalization is not None:
+            self.input_norm = IMAGE_INPUT_NORMALIZATIONS[self.input_normalization](n_channels, affine=layer_norm_affine)
+        stem_in = getattr(self.input_norm, "out_channels", n_channels)
+        self.stem = nn.Conv2d(stem_in, hidden_channels, kernel_size=3, stride=2, padding=1)
         self.stem_norm = make_channel_norm(hidden_channels, use_layer_norm, layer_norm_affine)
         self.stem_pool = nn.MaxPool2d(kernel_size=2, stride=2)
         self.blocks = nn.Sequential(
@@ -306,7 +479,7 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     def _features(self, observations: th.Tensor) -> th.Tensor:
         raw = observations.dtype == th.uint8
         x = observations.to(self.stem.weight.dtype if raw else observations.dtype, memory_format=th.channels_last)
-        if isinstance(self.input_norm, ChannelLayerNorm):
+        if self.input_normalization is not None:
             x = self._normalized_stem(x, scale=255.0 if raw else 1.0)
         else:
             x = self.stem(x / 255.0 - self.offset if raw else x - self.offset)
@@ -316,18 +489,17 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         return x if self.projection is None else self.projection(x)
 
     def _normalized_stem(self, x: th.Tensor, scale: float) -> th.Tensor:
-        """``stem(input_norm(x / scale - offset))`` computed with the input LayerNorm's affine folded into the stem
-        convolution (module docstring); ``x`` is ``channels_last``."""
-        norm = self.input_norm.norm
-        # Shift-invariant, and the scale moves into epsilon: LN(x / s - o; eps) = LN(x; s^2 eps).
-        x_hat = F.layer_norm(x.permute(0, 2, 3, 1), norm.normalized_shape, eps=norm.eps * scale**2).permute(0, 3, 1, 2)
+        """``stem(input_norm(x / scale - offset))`` computed with the input normalisation's affine folded into the
+        stem convolution (module docstring); ``x`` is ``channels_last``."""
+        norm = self.input_norm
+        x_hat = norm.standardize(x, scale, self.offset)
         stem = self.stem
         if norm.weight is None:
             return stem(x_hat)
         weight = stem.weight * norm.weight.view(1, -1, 1, 1)
         # conv_W of the constant bias image: one value per output channel inside (it joins the stem's bias), other
         # values on the edges that read the zero padding.
-        bias_image = norm.bias.view(1, -1, 1, 1).expand(1, -1, *x.shape[2:])
+        bias_image = norm.bias.view(1, -1, 1, 1).expand(1, -1, *x_hat.shape[2:])
         bias_map = F.conv2d(bias_image, stem.weight, None, stem.stride, stem.padding)
         inside = bias_map[:, :, 1, 1]
         out = F.conv2d(x_hat, weight, stem.bias + inside[0], stem.stride, stem.padding)
@@ -492,17 +664,25 @@ class RunningObsNormalizer(nn.Module):
 
 class SimbaStateExtractor(BaseFeaturesExtractor):
     """Vector-observation features for ``MlpPolicy``: running-statistics normalisation, then shift-and-L2-norm
-    (SimbaV2's state input; issue "VSimbaSAC", ``MlpPolicy``). ``features_dim = obs_dim + 1``.
+    (SimbaV2's state input; docs/recipe.md, ``MlpPolicy``). ``features_dim = obs_dim + 1``.
 
     :param observation_space: a flat (or flattenable) ``Box``
-    :param input_normalization: keep the normalisation (Table 1 (b) "No Input Normalization" sets False;
-        the observations are then only flattened)
+    :param input_normalization: keep the normalisation (``True`` or ``"auto"``; Table 1 (b) "No Input
+        Normalization" sets False: the observations are then only flattened). The image normalisations'
+        names are refused: they configure an image encoder, which this extractor is not
     """
 
-    def __init__(self, observation_space: spaces.Box, input_normalization: bool = True):
+    def __init__(self, observation_space: spaces.Box, input_normalization: bool | str = True):
         if not isinstance(observation_space, spaces.Box):
             raise InvalidValueError(f"SimbaStateExtractor needs a Box observation space, got {observation_space}.")
+        if not (isinstance(input_normalization, bool) or input_normalization == "auto"):
+            raise InvalidValueError(
+                f"input_normalization={input_normalization!r} names an image input normalisation, but the observations "
+                f"{observation_space} are vectors (SimbaStateExtractor, MlpPolicy): pass True or 'auto' (running "
+                "statistics and shift-and-L2-norm) or False (Table 1 (b))."
+            )
         dim = math.prod(observation_space.shape)
+        input_normalization = input_normalization is not False
         self.input_normalization = input_normalization
         super().__init__(observation_space, features_dim=dim + 1 if input_normalization else dim)
         self.normalizer = RunningObsNormalizer(dim)
@@ -529,7 +709,12 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
     :param observation_space: a ``Dict`` of image and vector ``Box`` spaces
     :param normalized_image: image keys hold already-scaled floats
     :param encoder_kwargs: keyword arguments of each :class:`VSimbaEncoder`
-    :param input_normalization: forwarded to the encoders and the vector extractor (Table 1 (b))
+    :param input_normalization: the encoders' input normalisation (:func:`image_input_normalization`); the vector
+        extractor keeps its normalisation unless it is ``False`` (Table 1 (b))
+    :param use_layer_norm: forwarded to the encoders (Table 1 (a)); named here, not left to ``encoder_kwargs``, so
+        that the policy, which forwards the switches an extractor's signature names, reaches the encoders
+    :param layer_norm_affine: forwarded to the encoders (Table 1 (c))
+    :param use_residual: forwarded to the encoders (Table 1 (d))
     :param cnn_output_dim: output width of each image encoder, as for SB3's ``CombinedExtractor``; ``None`` (the
         paper) keeps their natural size, another value projects each to it (:class:`VSimbaEncoder`'s
         ``features_dim``)
@@ -539,12 +724,21 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         self,
         observation_space: spaces.Dict,
         normalized_image: bool = False,
-        input_normalization: bool = True,
+        input_normalization: bool | str = "auto",
+        use_layer_norm: bool = True,
+        layer_norm_affine: bool = True,
+        use_residual: bool = True,
         cnn_output_dim: int | None = None,
         **encoder_kwargs,
     ):
         if not isinstance(observation_space, spaces.Dict):
             raise InvalidValueError(f"MultiInputPolicy needs a Dict observation space, got {observation_space}.")
+        if "features_dim" in encoder_kwargs:
+            raise InvalidValueError(
+                f"MultiInputPolicy: features_extractor_kwargs has features_dim={encoder_kwargs['features_dim']!r}; "
+                "VSimbaCombinedExtractor's width is the sum of its parts. Pass cnn_output_dim instead (each image "
+                "encoder's width, as for SB3's CombinedExtractor)."
+            )
         image_keys = sorted(k for k, s in observation_space.spaces.items() if is_image_space(s, normalized_image=True))
         vector_keys = sorted(k for k in observation_space.spaces if k not in image_keys)
         encoders = {
@@ -552,6 +746,9 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
                 observation_space[key],
                 normalized_image=normalized_image,
                 input_normalization=input_normalization,
+                use_layer_norm=use_layer_norm,
+                layer_norm_affine=layer_norm_affine,
+                use_residual=use_residual,
                 features_dim=cnn_output_dim,
                 **encoder_kwargs,
             )
@@ -560,7 +757,8 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         # SB3's preprocessing one-hot encodes Discrete keys before the extractor: their width is the flattened one.
         vector_dim = sum(get_flattened_obs_dim(observation_space[k]) for k in vector_keys)
         vector_space = spaces.Box(-np.inf, np.inf, (vector_dim,), np.float32)
-        vector = SimbaStateExtractor(vector_space, input_normalization) if vector_keys else None
+        image_input_normalization(input_normalization)  # refused here even without image keys
+        vector = SimbaStateExtractor(vector_space, input_normalization is not False) if vector_keys else None
         features_dim = sum(e.features_dim for e in encoders.values()) + (vector.features_dim if vector else 0)
         super().__init__(observation_space, features_dim=features_dim)
         self.image_keys, self.vector_keys = image_keys, vector_keys

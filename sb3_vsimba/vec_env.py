@@ -12,10 +12,18 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecNormalize,
+    unwrap_vec_normalize,
+)
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_vsimba.envs.wrappers import TerminalFrame, to_channel_first
+from sb3_vsimba.errors import InvalidValueError
 
 
 class VecPixelObservation(VecEnvWrapper):
@@ -237,6 +245,10 @@ class VecReturnScaling(VecNormalize):
     :param gamma: discount of G; use the agent's discount (``make_vsimba_env`` passes the heuristic one)
     :param epsilon: added to ``var_G`` under the square root (1e-8, paper Appendix B)
     :param support_bound: the critic's support bound (5, paper Appendix B): a scaled return stays within it
+    :param restart_on_truncation: restart G at every episode end, as the paper (default). ``False`` restarts it only
+        at terminations and carries it through time-limit truncations (``TimeLimit.truncated``), as the TD target
+        bootstraps through them: on short time-limited episodes G then measures the horizon the critic learns
+        (docs/guide/reward_scaling.md, "Short episodes")
     """
 
     def __init__(
@@ -246,8 +258,19 @@ class VecReturnScaling(VecNormalize):
         gamma: float = 0.99,
         epsilon: float = 1e-8,
         support_bound: float = 5.0,
+        restart_on_truncation: bool = True,
     ) -> None:
         _check_scaling_parameters(gamma, epsilon, support_bound)
+        inner = unwrap_vec_normalize(venv)
+        if inner is not None and inner.norm_obs:
+            # SB3's off-policy algorithms store get_original_obs() of the outermost VecNormalize: here the inner one's
+            # normalised observations, which would never be normalised again at sampling.
+            raise InvalidValueError(
+                f"VecReturnScaling over a {type(inner).__name__} with norm_obs=True: the replay buffer would store its "
+                "normalised observations, never normalised again at sampling. Make VecNormalize(norm_obs=True, "
+                "norm_reward=False) the outermost wrapper instead, without VecReturnScaling, and keep "
+                "VSimbaSAC(reward_scaling='auto'): the algorithm then scales the rewards."
+            )
         super().__init__(
             venv,
             training=training,
@@ -258,6 +281,7 @@ class VecReturnScaling(VecNormalize):
             epsilon=epsilon,
         )
         self.support_bound = support_bound
+        self.restart_on_truncation = restart_on_truncation
         self.ret_rms = ReturnStatistics()
 
     @property
@@ -270,6 +294,14 @@ class VecReturnScaling(VecNormalize):
         self.ret_rms, self.returns = _update_return_statistics(
             self.ret_rms, self.returns, reward, self.gamma, type(self).__name__
         )
+        self._updated_returns = self.returns.copy()  # VecNormalize zeroes G in place at every done
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = super().step_wait()
+        if self.training and not self.restart_on_truncation:
+            truncated = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos]) & dones
+            self.returns[truncated] = self._updated_returns[truncated]
+        return obs, rewards, dones, infos
 
     def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
         """Scale rewards with the current statistics (does not update them); unchanged when ``norm_reward`` is
@@ -308,11 +340,25 @@ class RewardScaler:
     :param gamma: discount of G: the agent's discount
     :param epsilon: added to ``var_G`` under the square root (1e-8)
     :param support_bound: the critic's support bound (5): a scaled return stays within it
+    :param restart_on_truncation: ``True`` restarts G at every episode start, as :class:`VecReturnScaling` and the
+        paper; ``False`` carries G through the starts that follow a time-limit truncation, as the TD target
+        bootstraps through them (docs/guide/reward_scaling.md, "Short episodes")
     """
 
-    def __init__(self, n_envs: int, gamma: float, epsilon: float = 1e-8, support_bound: float = 5.0) -> None:
+    #: Scalers pickled before the choice existed restarted G at every episode end.
+    restart_on_truncation = True
+
+    def __init__(
+        self,
+        n_envs: int,
+        gamma: float,
+        epsilon: float = 1e-8,
+        support_bound: float = 5.0,
+        restart_on_truncation: bool = True,
+    ) -> None:
         _check_scaling_parameters(gamma, epsilon, support_bound)
         self.gamma, self.epsilon, self.support_bound = gamma, epsilon, support_bound
+        self.restart_on_truncation = restart_on_truncation
         self.ret_rms = ReturnStatistics()
         self.returns = np.zeros(n_envs)
 
@@ -330,13 +376,20 @@ class RewardScaler:
         if self.returns.shape != (n_envs,):
             self.returns = np.zeros(n_envs)
 
-    def update(self, reward: np.ndarray, episode_starts: np.ndarray) -> None:
+    def update(
+        self, reward: np.ndarray, episode_starts: np.ndarray, after_truncation: np.ndarray | None = None
+    ) -> None:
         """Add one collected step of every env to the statistics.
 
         :param reward: the raw rewards, one per env
         :param episode_starts: which envs started a new episode with this step's observation
+        :param after_truncation: which of those starts follow a time-limit truncation (G carries through them unless
+            ``restart_on_truncation``); ``None``: none do
         """
-        returns = np.where(np.asarray(episode_starts, dtype=bool), 0.0, self.returns)
+        restart = np.asarray(episode_starts, dtype=bool)
+        if after_truncation is not None and not self.restart_on_truncation:
+            restart = restart & ~np.asarray(after_truncation, dtype=bool)
+        returns = np.where(restart, 0.0, self.returns)
         self.ret_rms, self.returns = _update_return_statistics(
             self.ret_rms, returns, np.asarray(reward), self.gamma, "VSimbaSAC's reward scaling"
         )

@@ -22,7 +22,9 @@ from torch.nn import functional as F
 from sb3_vsimba.augmentations import random_shift
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
 from sb3_vsimba.buffers import FrameStackReplayBuffer, MemoryEfficientNStepReplayBuffer
+from sb3_vsimba.diagnostics import feature_spread
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target, edge_mass
+from sb3_vsimba.envs.registration import ENV_IDS
 from sb3_vsimba.errors import InvalidValueError, check_auto_or_bool
 from sb3_vsimba.pipeline import AUTO_OVERLAP, PipelineMixin
 from sb3_vsimba.policies import (
@@ -34,6 +36,7 @@ from sb3_vsimba.policies import (
     VSimbaPolicy,
     VSimbaQNetworks,
 )
+from sb3_vsimba.torch_layers import AUTO_IMAGE_INPUT_NORMALIZATION
 from sb3_vsimba.vec_env import RewardScaler, SamplingNormalizer, VecReturnScaling
 
 SelfVSimbaSAC = TypeVar("SelfVSimbaSAC", bound="VSimbaSAC")
@@ -42,6 +45,9 @@ SelfVSimbaSAC = TypeVar("SelfVSimbaSAC", bound="VSimbaSAC")
 TARGET_CLIP_WINDOW = 1_000
 #: Share of the projected targets' mass on the edge atoms above which the support is said to clip.
 TARGET_CLIP_WARNING = 0.1
+#: ``train/feature_spread`` (the features' spread across a batch, relative to their size) below which the encoder is
+#: said not to tell the observations apart.
+FEATURE_SPREAD_WARNING = 1e-3
 
 
 class VSimbaSAC(PipelineMixin, SAC):
@@ -83,8 +89,11 @@ class VSimbaSAC(PipelineMixin, SAC):
     :param optimize_memory_usage: store each observation once (SB3's memory-saving variant). With n-step returns
         on vector observations the buffer is :class:`~sb3_vsimba.buffers.MemoryEfficientNStepReplayBuffer`;
         frame-stacked images always get :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer`, which stores every
-        frame once (the flag is then set to ``False``). As in SB3, it needs
-        ``replay_buffer_kwargs=dict(handle_timeout_termination=False)`` and ``Dict`` observations do not support it
+        frame once and handles time limits itself (the flag is then set to ``False``, and a
+        ``handle_timeout_termination=False`` given with it is dropped with a warning, so that time-limit truncations
+        still bootstrap). Elsewhere, as in SB3, it needs ``replay_buffer_kwargs=dict(handle_timeout_termination=False)``
+        (refused without it) and ``Dict`` observations do not support it (refused); docs/guide/replay.md, "Which
+        buffer", has every combination
     :param n_steps: TD steps (3)
     :param ent_coef: ``"auto_<init>"`` to learn the temperature from ``init`` (``"auto_0.01"``), or a float
     :param target_update_interval: gradient steps between target updates (1)
@@ -116,7 +125,11 @@ class VSimbaSAC(PipelineMixin, SAC):
         steps (``n_envs > 1`` with ``gradient_steps=-1``, or ``train_freq > 1``)
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder
-    :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches)
+    :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches). Its
+        ``input_normalization`` (``"auto"`` by default) is decided here for the image policies (``CnnPolicy``,
+        ``MultiInputPolicy``): ``"channel"`` (the paper's port) when every env is one of the paper's ``vsimba/``
+        envs, ``"frame"`` (keeps brightness, :class:`~sb3_vsimba.torch_layers.FrameLayerNorm`) otherwise; the
+        decision is written into ``policy_kwargs`` and so saved with the model (docs/recipe.md, Encoder)
     :param verbose: verbosity level
     :param seed: random seed
     :param device: torch device
@@ -181,6 +194,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         self.reward_scaler: RewardScaler | None = None
         self._target_clip_window = (0.0, 0)
         self._target_clip_warned = False
+        self._feature_spread_checked = False
         if isinstance(env, str) and env.startswith("vsimba/"):
             # SB3 would gym.make the id as it is: single frames, raw rewards, gamma 0.99.
             warnings.warn(
@@ -219,12 +233,52 @@ class VSimbaSAC(PipelineMixin, SAC):
             device=device,
             _init_setup_model=False,
         )
+        self._input_normalization_reason = self._resolve_input_normalization()
         if _init_setup_model:
             self._setup_model()
+
+    def _image_policy(self) -> bool:
+        """Whether the policy has V-Simba image encoders, whose input normalisation ``"auto"`` leaves to the env."""
+        policy_class = self.policy_class
+        return isinstance(policy_class, type) and issubclass(policy_class, (CnnPolicy, MultiInputPolicy))
+
+    def _uses_paper_envs(self) -> bool:
+        """Whether every env of the VecEnv is one of the package's ``vsimba/`` envs (the paper's suites)."""
+        if self.env is None:
+            return False
+        return all(spec is not None and spec.id in ENV_IDS for spec in self.env.get_attr("spec"))
+
+    def _resolve_input_normalization(self) -> str | None:
+        """Turn the image policies' ``input_normalization="auto"`` into a named normalisation in ``policy_kwargs``
+        (so that ``save()`` keeps it), and say why.
+
+        :return: why it was chosen, ``None`` when the user named it or the policy has no V-Simba image encoder
+        """
+        self.policy_kwargs = dict(self.policy_kwargs)  # not the caller's dict
+        if not self._image_policy() or self.policy_kwargs.get("input_normalization", "auto") != "auto":
+            return None
+        if self._uses_paper_envs():
+            self.policy_kwargs["input_normalization"] = "channel"
+            return "the paper's envs (vsimba/ ids): the per-pixel channel LayerNorm of the paper's port"
+        self.policy_kwargs["input_normalization"] = AUTO_IMAGE_INPUT_NORMALIZATION
+        return (
+            "not one of the paper's envs: the LayerNorm over the whole frame, which keeps brightness (a per-pixel "
+            "channel LayerNorm maps gray, white and black pixels, and single-channel images, to one value)"
+        )
 
     def _setup_model(self) -> None:
         if self.target_entropy == "auto":
             self.target_entropy = -0.5 * float(np.prod(self.action_space.shape))
+        if self._image_policy() and "input_normalization" not in self.policy_kwargs:
+            # Saved before the input normalisation was a choice: those models used the channel LayerNorm.
+            self.policy_kwargs["input_normalization"] = "channel"
+            self._input_normalization_reason = "a model saved before the choice existed, which used it"
+        reason = getattr(self, "_input_normalization_reason", None)
+        if reason is not None and self.verbose >= 1:
+            print(
+                f"VSimbaSAC: image input normalisation {self.policy_kwargs['input_normalization']!r} ({reason}); "
+                "set policy_kwargs=dict(input_normalization=...) to choose."
+            )
         scaling = self._vec_normalize_env
         if isinstance(scaling, VecReturnScaling) and not np.isclose(scaling.gamma, self.gamma):
             warnings.warn(
@@ -241,13 +295,14 @@ class VSimbaSAC(PipelineMixin, SAC):
             )
             self.n_steps = 1
         n_stack = self._frame_stack_size()
+        self._check_memory_optimization(n_stack)
         if self.replay_buffer_class is None and n_stack is not None:
             self.replay_buffer_class = FrameStackReplayBuffer
             self.replay_buffer_kwargs = {
                 "n_stack": n_stack,
                 "n_steps": self.n_steps,
                 "gamma": self.gamma,
-                "storage_device": "auto",  # frames in GPU memory when they fit there (issue 14)
+                "storage_device": "auto",  # frames in GPU memory when they fit there (docs/guide/speed.md)
                 **self.replay_buffer_kwargs,
             }
             # It stores every frame once already: what optimize_memory_usage asks for, with timeouts and n-steps.
@@ -302,7 +357,15 @@ class VSimbaSAC(PipelineMixin, SAC):
                 print(f"VSimbaSAC: no reward scaling by the algorithm ({reason}).")
             return
         if self.reward_scaler is None:
-            self.reward_scaler = RewardScaler(self.n_envs, self.gamma, support_bound=self._support_bound())
+            # On the paper's envs G restarts at every episode end (the paper, and VecReturnScaling's default); elsewhere
+            # it restarts at terminations only, as the TD target bootstraps through time limits: on short
+            # time-limited episodes a G cut at each truncation would measure a shorter horizon than the critic learns.
+            self.reward_scaler = RewardScaler(
+                self.n_envs,
+                self.gamma,
+                support_bound=self._support_bound(),
+                restart_on_truncation=self._uses_paper_envs(),
+            )
         else:
             self.reward_scaler.set_num_envs(self.n_envs)
         if self.verbose >= 1:
@@ -328,16 +391,30 @@ class VSimbaSAC(PipelineMixin, SAC):
         return min(abs(v) for v in (v_min, v_max) if v != 0.0)
 
     def _refuse_nested_reward_normalization(self) -> None:
-        """SB3 reads raw rewards from the outermost ``VecNormalize`` only; one that normalises rewards below it would
-        hand already-scaled rewards to the replay buffer, scaled again at sampling."""
+        """SB3 reads raw rewards and observations from the outermost ``VecNormalize`` only (``get_original_reward``,
+        ``get_original_obs``). One that normalises rewards below it hands already-scaled rewards to the replay buffer,
+        refused when they are scaled again at sampling (by the outermost one or by the algorithm; with
+        ``reward_scaling=False`` and an outermost one that leaves rewards alone they are scaled once, as in SB3's SAC).
+        One that normalises observations below it hands the buffer observations normalised with the statistics of
+        their collection, never normalised again: always refused."""
         env = self.env
         outer = self._vec_normalize_env
+        scaled_again = bool(outer is not None and outer.norm_reward) or self.reward_scaling is not False
         while isinstance(env, VecEnvWrapper):
-            if isinstance(env, VecNormalize) and env is not outer and env.norm_reward:
+            if isinstance(env, VecNormalize) and env is not outer and env.norm_reward and scaled_again:
                 raise InvalidValueError(
                     f"The env has a {type(env).__name__} with norm_reward=True below its outermost "
                     f"{type(outer).__name__}: its rewards would be scaled twice. Keep one VecNormalize that "
-                    "normalises rewards, outermost (make_vsimba_env puts VecReturnScaling there)."
+                    "normalises rewards, outermost (make_vsimba_env puts VecReturnScaling there), or pass "
+                    "reward_scaling=False with an outermost VecNormalize that does not normalise rewards."
+                )
+            if isinstance(env, VecNormalize) and env is not outer and env.norm_obs:
+                raise InvalidValueError(
+                    f"The env has a {type(env).__name__} with norm_obs=True below its outermost "
+                    f"{type(outer).__name__}: the replay buffer would store observations normalised with the "
+                    "statistics of their collection, never normalised again at sampling. Make the VecNormalize with "
+                    "norm_obs=True (and norm_reward=False) the outermost wrapper, without VecReturnScaling, and keep "
+                    "reward_scaling='auto': the algorithm then scales the rewards."
                 )
             env = env.venv
 
@@ -381,6 +458,50 @@ class VSimbaSAC(PipelineMixin, SAC):
             modules.append(self.actor.features_extractor)
         for module in modules:
             module.compile()
+
+    def _check_memory_optimization(self, n_stack: int | None) -> None:
+        """Keep time-limit bootstrapping under ``optimize_memory_usage`` where the buffer can, and refuse the flag with
+        a message that names the fix where it cannot (docs/guide/replay.md, "Which buffer").
+
+        SB3's memory-saving buffers cannot tell a truncated episode's last observation from the next episode's first,
+        hence SB3's rule that the flag needs ``handle_timeout_termination=False``: time-limit truncations then end
+        episodes without bootstrapping. Frame stacks get :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer`, which
+        stores every frame once and handles time limits itself, so that rule's ``handle_timeout_termination=False``
+        is dropped there (with a warning): every DMC episode ends at its time limit and would otherwise never
+        bootstrap.
+
+        :param n_stack: frames per observation of a ``VecFrameStack`` of images, else ``None``
+        """
+        if not self.optimize_memory_usage or self.replay_buffer_class is not None:
+            return  # an explicit buffer class gets SB3's behaviour
+        if n_stack is not None:
+            if not self.replay_buffer_kwargs.get("handle_timeout_termination", True):
+                warnings.warn(
+                    "optimize_memory_usage=True on frame-stacked images: FrameStackReplayBuffer stores every frame "
+                    "once and handles time limits itself, so replay_buffer_kwargs' handle_timeout_termination=False "
+                    "(SB3's rule for its memory-saving buffer) is dropped and time-limit truncations bootstrap. To "
+                    "treat them as terminations, pass handle_timeout_termination=False without optimize_memory_usage.",
+                    stacklevel=3,
+                )
+                self.replay_buffer_kwargs = {
+                    key: value
+                    for key, value in self.replay_buffer_kwargs.items()
+                    if key != "handle_timeout_termination"
+                }
+            return
+        if isinstance(self.observation_space, spaces.Dict):
+            raise InvalidValueError(
+                "optimize_memory_usage=True: SB3's DictReplayBuffer, the buffer of Dict observations, does not support "
+                "it. Pass optimize_memory_usage=False."
+            )
+        if self.replay_buffer_kwargs.get("handle_timeout_termination", True):
+            raise InvalidValueError(
+                "optimize_memory_usage=True stores each observation once, and that buffer (SB3's ReplayBuffer variant) "
+                "cannot tell a time-limit truncation from the next episode's start. As in SB3, pass "
+                "replay_buffer_kwargs=dict(handle_timeout_termination=False) with it (time-limit truncations then end "
+                "episodes without bootstrapping), or keep optimize_memory_usage=False (truncations bootstrap); "
+                "frame-stacked images (VecFrameStack) keep bootstrapping either way."
+            )
 
     def _frame_stack_size(self) -> int | None:
         """Frames per observation when the env stacks image frames with SB3's ``VecFrameStack`` (or a subclass),
@@ -502,7 +623,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         self._update_learning_rate(optimizers)
 
         logs: dict[str, list[th.Tensor]] = {
-            k: [] for k in ("actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean")
+            k: [] for k in ("actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean", "feature_spread")
         }
         if self.ent_coef_optimizer is not None:
             logs["ent_coef_loss"] = []
@@ -520,6 +641,33 @@ class VSimbaSAC(PipelineMixin, SAC):
             self.logger.record(f"train/{key}", value)
         if "target_clip_fraction" in logs:
             self._watch_target_clipping(means[list(logs).index("target_clip_fraction")], gradient_steps)
+        if not self._feature_spread_checked:
+            self._feature_spread_checked = True
+            self._check_feature_spread(means[list(logs).index("feature_spread")])
+
+    def _check_feature_spread(self, spread: float) -> None:
+        """Warn, once, when the encoder gives every observation of the first batches the same features: the agent
+        is then blind, whatever it learns (a per-pixel channel LayerNorm on gray or single-channel frames, or
+        observations that do not change)."""
+        if spread >= FEATURE_SPREAD_WARNING:
+            return
+        encoder = self.critic.features_extractor
+        encoders = getattr(encoder, "encoders", {"": encoder}).values()
+        modes = {getattr(e, "input_normalization", None) for e in encoders}
+        named = " and ".join(sorted(m for m in modes if isinstance(m, str)))
+        fix = (
+            f"The image input normalisation is {named!r}, which maps every pixel whose channels are "
+            "equal (gray, white, black, single-channel frames) to one value: pass "
+            "policy_kwargs=dict(input_normalization='frame') (keeps brightness; docs/recipe.md, Encoder)."
+            if modes & {"channel", "shift"}
+            else "Check that the observations change with the state (render the right camera, or the right keys)."
+        )
+        warnings.warn(
+            f"The encoder's features hardly differ across the first training batch: train/feature_spread = "
+            f"{spread:.3g} (below {FEATURE_SPREAD_WARNING:g}; unrelated observations give about 0.1 to 1), so the "
+            f"agent cannot tell its observations apart. {fix}",
+            stacklevel=2,
+        )
 
     def _watch_target_clipping(self, fraction: float, gradient_steps: int) -> None:
         """Warn once when the projected TD targets' mass on the support's edge atoms averages above
@@ -535,19 +683,42 @@ class VSimbaSAC(PipelineMixin, SAC):
             return
         self._target_clip_warned = True
         support = self.critic.q_networks.support
-        scaling = (
-            f"rewards are scaled with scale {self.reward_scaler.reward_scale:.4g}"
-            if self.reward_scaler is not None
-            else f"the algorithm does not scale rewards (reward_scaling={self.reward_scaling!r})"
-        )
         warnings.warn(
             f"The critic's TD targets put {100 * total / count:.1f}% of their probability mass on the edge atoms of "
             f"the support [{support[0].item():g}, {support[-1].item():g}] over the last {count} updates (at env step "
             f"{self.num_timesteps}; train/target_clip_fraction): the returns exceed the support, so the critic "
-            f"cannot tell values apart. Here {scaling}. Fixes: turn reward scaling on (reward_scaling='auto' or "
-            "True, or make_vsimba_env), or widen the support (policy_kwargs=dict(v_min=..., v_max=...)).",
+            f"cannot tell values apart. {self._clipping_advice()}",
             stacklevel=2,
         )
+
+    def _clipping_advice(self) -> str:
+        """What scales the rewards now, and the fixes that fit that case (docs/guide/reward_scaling.md)."""
+        widen = "widen the support (policy_kwargs=dict(v_min=..., v_max=...))"
+        vec_normalize = self._vec_normalize_env
+        if self.reward_scaler is not None:
+            scaler, who = self.reward_scaler, "the algorithm (reward_scaling)"
+        elif isinstance(vec_normalize, VecReturnScaling) and vec_normalize.norm_reward:
+            scaler, who = vec_normalize, "the env's VecReturnScaling"
+        elif vec_normalize is not None and vec_normalize.norm_reward:
+            return (
+                f"Here the env's {type(vec_normalize).__name__} normalises rewards by the return's standard deviation "
+                "alone, which does not bound the returns. Fixes: VecReturnScaling instead (make_vsimba_env), or "
+                f"reward_scaling=True, or {widen}."
+            )
+        else:
+            return (
+                f"Here nothing scales the rewards (reward_scaling={self.reward_scaling!r}). Fixes: turn reward scaling "
+                f"on (reward_scaling='auto' or True, or make_vsimba_env), or {widen}."
+            )
+        advice = f"Here {who} scales rewards already (scale {scaler.reward_scale:.4g}). Fixes: "
+        if scaler.restart_on_truncation:
+            advice += (
+                "if episodes end at a time limit, its return restarts there while the TD target bootstraps through "
+                "it, so short time-limited episodes under-measure the horizon: carry it through truncations "
+                "(VecReturnScaling(restart_on_truncation=False), or the algorithm's scaling on an env that is not "
+                "one of the paper's); "
+            )
+        return advice + f"check that gamma is the scaling's gamma; or {widen}."
 
     def _raise_non_finite(self, what: str) -> None:
         """Stop training on a non-finite value, naming it and the parameter groups that went non-finite."""
@@ -625,6 +796,7 @@ class VSimbaSAC(PipelineMixin, SAC):
             logs["ent_coef"].append(actor_alpha.reshape(()))  # as SB3: the value the actor loss used
             logs["entropy"].append(entropy)
             logs["q_mean"].append(q_pi.detach().mean())
+            logs["feature_spread"].append(feature_spread(features))
             if "target_clip_fraction" in logs:
                 logs["target_clip_fraction"].append(edge_mass(target))
 
@@ -643,8 +815,12 @@ class VSimbaSAC(PipelineMixin, SAC):
             update_statistics(obs_as_tensor(new_obs, self.device))
         if self.reward_scaler is not None:
             raw = reward if self._vec_normalize_env is None else self._vec_normalize_env.get_original_reward()
-            starts = self._last_episode_starts
-            self.reward_scaler.update(raw, np.ones(len(raw), dtype=bool) if starts is None else starts)
+            starts = np.ones(len(raw), dtype=bool) if self._last_episode_starts is None else self._last_episode_starts
+            truncated = getattr(self, "_last_truncations", None)
+            self.reward_scaler.update(
+                raw, starts, truncated if truncated is not None and len(truncated) == len(raw) else None
+            )
+            self._last_truncations = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos])
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         # SB3's off-policy loop leaves this at the reset's ones; the reward scaler needs it per step (it is what
         # on-policy algorithms keep there, and learn() and checkpoint restarts set it to ones after a reset).

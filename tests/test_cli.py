@@ -251,7 +251,8 @@ def test_optuna_two_workers_share_one_study(monkeypatch, tmp_path):
     assert model.lr_schedule(1.0) == expected["learning_rate"] and model.batch_size == expected["batch_size"]
     assert model.tau == expected["tau"] and model.n_steps == expected["n_steps"]
     assert model.ent_coef == expected["ent_coef"]
-    assert model.policy_kwargs == {**expected["policy_kwargs"], "use_sde": False}  # SAC adds use_sde
+    # SAC adds use_sde, VSimbaSAC its input normalisation for the paper's envs (docs/recipe.md, Encoder).
+    assert model.policy_kwargs == {**expected["policy_kwargs"], "use_sde": False, "input_normalization": "channel"}
 
 
 @pytest.mark.timeout(600)

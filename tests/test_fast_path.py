@@ -1,4 +1,4 @@
-"""The fast path of the V-Simba update (issue 6) computes what the plain path computes.
+"""The fast path of the V-Simba update computes what the plain path computes.
 
 Fast path: uint8 pixels straight into the encoder (scale folded into the input LayerNorm's epsilon), the input
 LayerNorm's affine folded into the stem convolution, batch chunks on the CPU, the actor's squashed Gaussian written
@@ -40,12 +40,24 @@ def channel_ln(x, ln):
     return y if ln.weight is None else y * ln.weight.view(1, -1, 1, 1) + ln.bias.view(1, -1, 1, 1)
 
 
+def frame_ln(x, gn):
+    """LayerNorm over each sample's whole (C, H, W) map with a per-channel affine, from its definition."""
+    mean = x.mean((1, 2, 3), keepdim=True)
+    var = x.var((1, 2, 3), keepdim=True, unbiased=False)
+    y = (x - mean) / th.sqrt(var + gn.eps)
+    return y if gn.weight is None else y * gn.weight.view(1, -1, 1, 1) + gn.bias.view(1, -1, 1, 1)
+
+
 def textbook_features(enc, images):
     """The encoder of docs/recipe.md, Encoder, on ``images`` scaled to [0, 1], in NCHW with explicit 1x1
     convolutions."""
     x = images - enc.offset
-    if not isinstance(enc.input_norm, th.nn.Identity):
+    if enc.input_normalization == "channel":
         x = channel_ln(x, enc.input_norm.norm)
+    elif enc.input_normalization == "shift":
+        x = channel_ln(th.cat([x, th.full_like(x[:, :1], enc.input_norm.shift)], dim=1), enc.input_norm.norm)
+    elif enc.input_normalization == "frame":
+        x = frame_ln(x, enc.input_norm.norm)
     x = F.max_pool2d(
         channel_ln(F.conv2d(x, enc.stem.weight, enc.stem.bias, stride=2, padding=1), enc.stem_norm.norm), 2
     )
@@ -83,7 +95,17 @@ def outputs_and_grads(enc, forward, images, grad_out):
 
 # Even and odd sizes: an odd side puts the zero padding under the stem's last output row or column too.
 @pytest.mark.parametrize("shape", [(9, 32, 32), (9, 15, 15), (3, 16, 17)])
-@pytest.mark.parametrize("kwargs", [{}, {"layer_norm_affine": False}, {"input_normalization": False}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"input_normalization": "channel"},
+        {"input_normalization": "channel", "layer_norm_affine": False},
+        {"input_normalization": False},
+        {"input_normalization": "shift"},
+        {"input_normalization": "frame"},
+        {"input_normalization": "frame", "layer_norm_affine": False},
+    ],
+)
 def test_encoder_matches_textbook_values_and_gradients(shape, kwargs):
     th.manual_seed(0)
     enc = perturbed_encoder(shape, **kwargs)

@@ -1,6 +1,6 @@
-"""VSimbaSAC(reward_scaling="auto") (issue 15): the algorithm scales rewards on any env that does not already
-normalise them, bitwise as VecReturnScaling would; the statistics travel with the model; the critic says when its
-support clips (train/target_clip_fraction)."""
+"""VSimbaSAC(reward_scaling="auto") (docs/guide/reward_scaling.md): the algorithm scales rewards on any env that
+does not already normalise them, bitwise as VecReturnScaling would; the statistics travel with the model; the critic
+says when its support clips (train/target_clip_fraction)."""
 
 from __future__ import annotations
 
@@ -141,6 +141,52 @@ def test_a_reward_normalising_vec_normalize_below_the_outermost_one_is_refused()
         make_model(nested)
 
 
+@pytest.mark.parametrize(
+    ("outer_norm_reward", "setting", "refused"),
+    [(False, False, False), (True, False, True), (False, "auto", True), (False, True, True)],
+)
+def test_a_nested_reward_normaliser_is_refused_only_where_rewards_would_be_scaled_twice(
+    outer_norm_reward, setting, refused
+):
+    """With reward_scaling=False and an outermost VecNormalize that leaves rewards alone, the inner VecReturnScaling
+    scales them once (SB3's SAC on that env): accepted, and the buffer stores and samples those scaled rewards."""
+    inner = VecReturnScaling(raw_env(frames=False), gamma=GAMMA)
+    env = VecNormalize(inner, norm_obs=False, norm_reward=outer_norm_reward, gamma=GAMMA)
+    if refused:
+        with pytest.raises(InvalidValueError, match="scaled twice"):
+            make_model(env, reward_scaling=setting)
+        return
+    model = make_model(env, reward_scaling=setting, n_steps=1, learning_starts=100)
+    scaled = []
+    step_wait = inner.step_wait
+
+    def record():
+        result = step_wait()
+        scaled.append(result[1].copy())
+        return result
+
+    inner.step_wait = record
+    model.learn(30)
+    buffer = model.replay_buffer
+    np.testing.assert_allclose(buffer.rewards[:30, 0], np.concatenate(scaled), rtol=1e-6)
+    batch = buffer._get_samples(np.arange(30), env=model._sampling_env())
+    np.testing.assert_allclose(batch.rewards.numpy()[:, 0], np.concatenate(scaled), rtol=1e-6)
+    assert np.abs(np.concatenate(scaled)).max() < 20  # scaled (the raw rewards are about 100)
+
+
+def test_return_scaling_over_an_observation_normaliser_is_refused():
+    """VecReturnScaling over VecNormalize(norm_obs=True): the buffer would store the inner wrapper's normalised
+    observations (SB3 reads get_original_obs of the outermost VecNormalize), never normalised again. Refused, naming
+    the layout that works (test_vec_normalize_observations_are_normalised_at_sampling_with_the_algorithm_scaling_rewards
+    checks it); the same nesting is refused by VSimbaSAC when it is built from VecNormalize objects."""
+    observations = VecNormalize(raw_env(frames=False), norm_obs=True, norm_reward=False)
+    with pytest.raises(InvalidValueError, match=r"norm_obs=True.*outermost wrapper instead, without VecReturnScaling"):
+        VecReturnScaling(observations, gamma=GAMMA)
+    nested = VecNormalize(observations, norm_obs=False, norm_reward=False)
+    with pytest.raises(InvalidValueError, match="norm_obs=True below its outermost VecNormalize"):
+        make_model(nested, reward_scaling=False)
+
+
 def test_verbose_says_once_what_was_done(capsys):
     make_model(raw_env(), verbose=1)
     make_model(VecReturnScaling(raw_env(), gamma=GAMMA), verbose=1)
@@ -162,9 +208,11 @@ def test_make_vsimba_env_gets_no_second_scaling():
 def test_auto_on_a_raw_env_trains_bitwise_as_the_env_wrapped_in_vec_return_scaling(n_envs):
     """The independent reference is the package's VecReturnScaling wrapper (tested against the recipe's formula in
     test_vec_env.py): the same seed gives the same statistics, the same stored and sampled rewards and the same
-    parameters."""
+    parameters. On an env that is not one of the paper's, G carries through time-limit truncations, as the wrapper's
+    ``restart_on_truncation=False`` does."""
     by_algorithm = make_model(raw_env(n_envs)).learn(90)  # one after the other: they share torch's global RNG
-    by_wrapper = make_model(VecReturnScaling(raw_env(n_envs), gamma=GAMMA)).learn(90)
+    assert not by_algorithm.reward_scaler.restart_on_truncation
+    by_wrapper = make_model(VecReturnScaling(raw_env(n_envs), gamma=GAMMA, restart_on_truncation=False)).learn(90)
     wrapper = by_wrapper.get_vec_normalize_env()
     scaler = by_algorithm.reward_scaler
     assert scaler.ret_rms.count == wrapper.ret_rms.count and scaler.ret_rms.count > 80
@@ -178,7 +226,8 @@ def test_auto_on_a_raw_env_trains_bitwise_as_the_env_wrapped_in_vec_return_scali
 
 def test_scaled_batches_follow_the_recipe_formula():
     """Sampled 1-step rewards are the stored raw rewards divided by max(sqrt(var_G + 1e-8), max|G| / 5), with G
-    recomputed here from the stored rewards and episode ends."""
+    recomputed here from the stored rewards and episode ends (restarting at terminations: on an env that is not one
+    of the paper's, G carries through time-limit truncations, as the TD target bootstraps through them)."""
     model = make_model(raw_env(), n_steps=1)
     model.learn(60)
     buffer = model.replay_buffer
@@ -188,8 +237,9 @@ def test_scaled_batches_follow_the_recipe_formula():
     for reward, done, timeout in zip(rewards, dones, timeouts, strict=True):
         g = GAMMA * g + float(reward)
         returns.append(g)
-        if done or timeout:
+        if done and not timeout:
             g = 0.0
+    assert timeouts.any() and (dones.astype(bool) & ~timeouts.astype(bool)).any()  # both kinds of episode end
     returns = np.array(returns)
     # Welford from count 1e-4 with mean 0, var 1, as SB3's RunningMeanStd starts.
     count, mean, var = 1e-4, 0.0, 1.0
@@ -363,6 +413,66 @@ def test_the_clipping_warning_fires_once_without_scaling_and_stays_silent_with_i
     scaled = make_model(raw_env(frames=False))
     assert clip_warnings(scaled, 100) == []
     assert scaled.logger.name_to_value["train/target_clip_fraction"] < 0.1
+
+
+class ShortTimeLimitedEpisodes(gym.Env):
+    """Rewards ``1 + 0.5 noise + 0.2 action``, 40-step episodes that a time limit ends: the TD target bootstraps
+    through every episode end, so the critic learns a horizon of about ``1 / (1 - gamma) = 100`` steps."""
+
+    def __init__(self) -> None:
+        self.observation_space = spaces.Box(-1, 1, (3,), np.float32)
+        self.action_space = spaces.Box(-1, 1, (1,), np.float32)
+        self.t = 0
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.t += 1
+        reward = 1.0 + 0.5 * self.np_random.normal() + 0.2 * float(action[0])
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), reward, False, self.t >= 40, {}
+
+
+def clip_fractions(venv: VecEnv, steps: int) -> tuple[list[float], list[str]]:
+    """The logged train/target_clip_fraction of every train() call, and the clipping warnings, of a short run."""
+    model = VSimbaSAC(
+        "MlpPolicy",
+        venv,
+        gamma=0.99,
+        batch_size=32,
+        learning_starts=200,
+        learning_rate=1e-3,
+        buffer_size=steps,
+        seed=0,
+        policy_kwargs=dict(critic_hidden_dim=64, critic_num_blocks=1, actor_hidden_dim=32, action_embed_dim=16),
+    )
+    fractions: list[float] = []
+    watch = model._watch_target_clipping
+    model._watch_target_clipping = lambda fraction, steps_: (fractions.append(fraction), watch(fraction, steps_))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(steps)
+    return fractions, [str(w.message) for w in caught if "edge atoms" in str(w.message)]
+
+
+def test_short_time_limited_episodes_keep_the_targets_inside_the_support(monkeypatch, one_torch_thread):
+    """G restarted at every time limit measures 40 steps of a 100-step horizon: the targets clip (the reference run,
+    VecReturnScaling's paper default). The algorithm's scaler carries G through truncations and stays inside."""
+    monkeypatch.setattr(vsimba_sac_module, "TARGET_CLIP_WINDOW", 500)
+
+    def env() -> VecEnv:
+        venv = DummyVecEnv([lambda: Monitor(ShortTimeLimitedEpisodes())])
+        venv.seed(0)
+        return venv
+
+    carried, quiet = clip_fractions(env(), 2000)
+    assert np.mean(carried[-500:]) < 0.1 and quiet == []
+    restarted, warned = clip_fractions(VecReturnScaling(env(), gamma=0.99), 2000)
+    assert np.mean(restarted[-500:]) > 0.1
+    # The advice fits the case: scaling is on already, so it names the truncations, not "turn reward scaling on".
+    assert len(warned) == 1 and "restart_on_truncation=False" in warned[0] and "turn reward scaling on" not in warned[0]
 
 
 def test_the_support_is_a_policy_keyword():

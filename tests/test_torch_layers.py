@@ -45,7 +45,7 @@ def reference_encoder(enc, images):
 
 def test_encoder_matches_reference_and_shapes():
     th.manual_seed(0)
-    enc = VSimbaEncoder(image_space())
+    enc = VSimbaEncoder(image_space(), input_normalization="channel")  # the paper's envs' (docs/recipe.md, Encoder)
     for p in enc.parameters():  # non-trivial LayerNorm affine parameters too
         p.data.add_(0.1 * th.randn_like(p))
     images = th.randint(0, 256, (4, 9, 84, 84), dtype=th.uint8)

@@ -117,7 +117,8 @@ def reference_update(policy, log_alpha, batch, target_entropy, tau, lr):
 
 @pytest.mark.parametrize("policy_kwargs", [{}, {"n_critics": 2}, {"critic_type": "mse"}])
 def test_train_step_matches_reference(policy_kwargs):
-    model = small_model(image_pad=0, policy_kwargs=dict(policy_kwargs))
+    # The paper's encoder (test_fast_path.py checks each input normalisation against its definition in float64).
+    model = small_model(image_pad=0, policy_kwargs=dict(policy_kwargs, input_normalization="channel"))
     model.learn(10)  # sets up the logger; no update before learning_starts
     batch = fixed_batch(model)
     model.replay_buffer.sample = lambda *args, **kwargs: batch

@@ -36,8 +36,31 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.policies import VSimbaActor, VSimbaPolicy
 from sb3_vsimba.torch_layers import check_image_space
+
+#: V-Simba's policy keywords that DrQ-v2's networks have no component for, with the reason (refused by
+#: :class:`DrQv2Policy` rather than ignored).
+VSIMBA_ONLY = {
+    "use_layer_norm": "DrQ-v2's networks have one LayerNorm, in each head's trunk, which is part of DrQ-v2 "
+    "(Table 1 (a) removes V-Simba's).",
+    "input_normalization": "the encoder has no input normalisation (DrQ-v2 scales pixels to x / 255 - 0.5; "
+    "Table 1 (b)).",
+    "layer_norm_affine": "DrQ-v2's trunk LayerNorm is DrQ-v2's own (Table 1 (c) ablates V-Simba's).",
+    "use_residual": "the predictors have no residual connections (Table 1 (d) ablates V-Simba's; IMPALA's encoder "
+    "blocks are IMPALA's).",
+    "n_atoms": "the scalar critic has no return support.",
+    "v_min": "the scalar critic has no return support.",
+    "v_max": "the scalar critic has no return support.",
+    "net_arch": "the heads are DrQ-v2's: set their widths with trunk_dim and hidden_dim.",
+    "actor_hidden_dim": "the heads are DrQ-v2's: set their widths with trunk_dim and hidden_dim.",
+    "actor_num_blocks": "DrQ-v2's heads have no residual blocks.",
+    "critic_hidden_dim": "the heads are DrQ-v2's: set their widths with trunk_dim and hidden_dim.",
+    "critic_num_blocks": "DrQ-v2's heads have no residual blocks.",
+    "action_embed_dim": "DrQ-v2's critic reads the raw action, without an embedding.",
+    "activation_fn": "DrQ-v2's heads use ReLU and tanh as published.",
+}
 
 
 def drqv2_init(module: nn.Module) -> None:
@@ -143,6 +166,7 @@ class DrQv2Actor(VSimbaActor):
     :param trunk_dim: trunk width (50)
     :param hidden_dim: width of the hidden layers (1024)
     :param normalize_images: divide uint8 images by 255 (SB3's preprocessing)
+    :param share_features_extractor: the encoder is the critic's (DrQ-v2): its output is detached here
     """
 
     init_weights = staticmethod(drqv2_init)
@@ -156,6 +180,7 @@ class DrQv2Actor(VSimbaActor):
         trunk_dim: int = 50,
         hidden_dim: int = 1024,
         normalize_images: bool = True,
+        share_features_extractor: bool = True,
     ):
         self.trunk_dim = trunk_dim  # read by make_trunk, which VSimbaActor.__init__ calls
         super().__init__(
@@ -165,6 +190,7 @@ class DrQv2Actor(VSimbaActor):
             features_dim,
             hidden_dim=hidden_dim,
             normalize_images=normalize_images,
+            share_features_extractor=share_features_extractor,
         )
 
     def make_trunk(self) -> nn.Module:
@@ -232,6 +258,11 @@ class DrQv2Policy(VSimbaPolicy):
     :param optimizer_class: optimiser of actor, critic + encoder and temperature (AdamW)
     :param optimizer_kwargs: its keyword arguments (DrQ-v2's Adam: no weight decay, eps 1e-8, by default)
     :param use_sde: not supported
+    :param share_features_extractor: ``True`` (DrQ-v2): one encoder, trained by the critic loss, read detached by the
+        actor; ``False``: the actor gets its own encoder, trained by the actor loss (as in SB3's SAC)
+    :param critic_type: ``"mse"``, the only critic DrQ-v2 has (accepted so that a configuration naming it works)
+    :param vsimba_only: V-Simba's switches (Table 1 (a)-(d), the return support, ``net_arch`` and the like): refused
+        with a message that names the switch and the fix, as these networks have none of those components
     """
 
     def __init__(
@@ -248,7 +279,24 @@ class DrQv2Policy(VSimbaPolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_sde: bool = False,
+        share_features_extractor: bool = True,
+        critic_type: str = "mse",
+        **vsimba_only: Any,
     ):
+        name = type(self).__name__
+        if vsimba_only:
+            switch, value = next(iter(vsimba_only.items()))
+            if switch not in VSIMBA_ONLY:
+                raise TypeError(f"{name}.__init__() got an unexpected keyword argument {switch!r}")
+            raise InvalidValueError(
+                f"{name}: {switch}={value!r} does not apply: {VSIMBA_ONLY[switch]} Drop it, or use CnnPolicy (the "
+                "V-Simba networks) for it."
+            )
+        if critic_type != "mse":
+            raise InvalidValueError(
+                f"{name}: critic_type={critic_type!r} does not apply: DrQ-v2's critic is scalar (mean squared error). "
+                "Drop it, or use CnnPolicy for the categorical critic."
+            )
         self.trunk_dim, self.hidden_dim = trunk_dim, hidden_dim
         if optimizer_kwargs is None:
             optimizer_kwargs = dict(weight_decay=0.0, betas=(0.9, 0.999), eps=1e-8)
@@ -264,6 +312,7 @@ class DrQv2Policy(VSimbaPolicy):
             optimizer_class=optimizer_class,
             optimizer_kwargs=optimizer_kwargs,
             use_sde=use_sde,
+            share_features_extractor=share_features_extractor,
         )
 
     def make_actor(self, encoder: BaseFeaturesExtractor) -> DrQv2Actor:
@@ -275,6 +324,7 @@ class DrQv2Policy(VSimbaPolicy):
             trunk_dim=self.trunk_dim,
             hidden_dim=self.hidden_dim,
             normalize_images=self.normalize_images,
+            share_features_extractor=self.share_features_extractor,
         )
 
     def make_q_networks(self, features_dim: int, action_dim: int) -> DrQv2QNetworks:  # type: ignore[override]
@@ -294,6 +344,7 @@ class DrQv2Policy(VSimbaPolicy):
             trunk_dim=self.trunk_dim,
             hidden_dim=self.hidden_dim,
             n_critics=self.q_networks_kwargs["n_critics"],
+            share_features_extractor=self.share_features_extractor,
             features_extractor_class=self.features_extractor_class,
             features_extractor_kwargs=self.features_extractor_kwargs,
             optimizer_class=self.optimizer_class,

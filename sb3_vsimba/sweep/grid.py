@@ -72,7 +72,7 @@ def _ablation(name: str, row: str, key: str, value: str, description: str) -> Va
 
 
 #: The sweep's variants: the recipe, the baselines of the paper's comparisons and the Table 1 ablations
-#: (README "VSimbaSAC" lists the switches).
+#: (docs/guide/diagnostics.md, "Ablations (Table 1)", lists the switches).
 VARIANTS: dict[str, Variant] = {
     variant.name: variant
     for variant in (
@@ -231,10 +231,11 @@ def _evaluate(expression: str, where: str) -> Any:
 
 
 def _merge(variant: dict[str, str], user: dict[str, str]) -> dict[str, str]:
-    """The user's hyperparameters over the variant's; ``policy_kwargs`` of both are merged (the user's win)."""
+    """The user's hyperparameters over the variant's; ``policy_kwargs`` of both are merged, the user's value winning
+    for a key both set (a dict display, not ``dict(**a, **b)``, which refuses a repeated key)."""
     merged = {**variant, **user}
     if "policy_kwargs" in variant and "policy_kwargs" in user:
-        merged["policy_kwargs"] = f"dict(**{variant['policy_kwargs']}, **{user['policy_kwargs']})"
+        merged["policy_kwargs"] = f"{{**{variant['policy_kwargs']}, **{user['policy_kwargs']}}}"
     return merged
 
 

@@ -32,12 +32,12 @@ test-all: install
 	$(PYTHON) -m pytest -q
 
 lint: $(VENV_STAMP)
-	$(PYTHON) -m ruff check sb3_vsimba tests benchmarks
-	$(PYTHON) -m ruff format --check sb3_vsimba tests benchmarks
+	$(PYTHON) -m ruff check sb3_vsimba tests benchmarks examples
+	$(PYTHON) -m ruff format --check sb3_vsimba tests benchmarks examples
 
 format: $(VENV_STAMP)
-	$(PYTHON) -m ruff check --fix sb3_vsimba tests benchmarks
-	$(PYTHON) -m ruff format sb3_vsimba tests benchmarks
+	$(PYTHON) -m ruff check --fix sb3_vsimba tests benchmarks examples
+	$(PYTHON) -m ruff format sb3_vsimba tests benchmarks examples
 
 demo: install
 	$(PYTHON) -m sb3_vsimba.demo

@@ -1,5 +1,6 @@
 """
-Bytes per transition of FrameStackReplayBuffer at full capacity, beside SB3's ReplayBuffer (issue 3).
+Bytes per transition of FrameStackReplayBuffer at full capacity, beside SB3's ReplayBuffer
+(docs/recipe.md, Replay memory).
 
 84x84 RGB frames, frame stack 3, 6-d actions. The buffer is filled past capacity (so it has wrapped) with
 synthetic episodes; its figure is measured twice: the bytes of every array it holds, and the growth of the

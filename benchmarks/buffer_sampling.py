@@ -1,5 +1,6 @@
 """
-Batch-256 n-step-3 sampling speed of FrameStackReplayBuffer beside SB3's NStepReplayBuffer (issue 3).
+Batch-256 n-step-3 sampling speed of FrameStackReplayBuffer beside SB3's NStepReplayBuffer
+(docs/recipe.md, Replay memory).
 
 Both buffers hold the same synthetic DMC-like data (84x84 RGB, frame stack 3, 500-step episodes padded with
 the reset frame), SB3's as full stacked obs and next_obs. Timings alternate between the buffers, in the same

@@ -1,6 +1,7 @@
 """
 V-Simba's and DrQ-v2's networks under the same VSimbaSAC on one DMC task, with the paper's stability diagnostics
-logged by DiagnosticsCallback, drawn as Figure 2(b): one row per architecture, one column per metric (issue 5).
+logged by DiagnosticsCallback, drawn as Figure 2(b): one row per architecture, one column per metric
+(paper, appendix A).
 
 Only the policy differs between the runs: same env pipeline (pixels, frame stack 3, action repeat 2, reward
 scaling), same seed, same SAC update, batch and schedule. Each architecture keeps its own optimiser settings

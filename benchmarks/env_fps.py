@@ -1,5 +1,5 @@
 """
-Environment steps per second of the pixel tasks, per suite (issue 8).
+Environment steps per second of the pixel tasks, per suite (docs/recipe.md, Environments).
 
 Each configuration is the training stack of ``make_vsimba_env`` (84x84 frames, action repeat 2, frame stack 3,
 reward scaling), stepped with uniform random actions after a warm-up: one env in this process (``DummyVecEnv``)

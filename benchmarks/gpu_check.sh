@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# GPU check of issues 6 and 14, one short script (about 13 minutes on one H100-class GPU, step 3 about 5 of them;
+# GPU check of the update speed and the learn() pipeline, one short script (about 13 minutes on one H100-class GPU, step 3 about 5 of them;
 # NOT RUN yet: no GPU was lent):
 #   1. update_speed.py on CUDA: one batch-256 gradient step of (a) VSimbaSAC, (b) DrQ-v2, (c) SB3 SAC, (d) the bare
 #      loop, interleaved; then (a) and (b) again with (a) compiled;
 #   2. learn_throughput.py: a short DMC walker-run training with EGL rendering, 1 env and 8 SubprocVecEnv workers,
 #      env / update split and the projected hours per 1M env steps;
-#   3. learn_throughput.py, the whole pipeline of issue 14: env steps overlapped with the updates (SubprocVecEnv
+#   3. learn_throughput.py, the whole learn() pipeline (docs/guide/speed.md): env steps overlapped with the updates (SubprocVecEnv
 #      workers), prefetched batches and the frames on the GPU when they fit (storage_device="auto"), beside the
 #      sequential loop and each part alone, interleaved over 2 rounds, 1 and 4 workers (about 5 minutes).
 # Replay frames are kept on the GPU (FrameStackReplayBuffer storage_device="cuda": 10.6 GB at 1M env steps).
@@ -55,7 +55,7 @@ timeout 240 python3 benchmarks/update_speed.py --device cuda --storage-device cu
 timeout 180 python3 benchmarks/learn_throughput.py --env-id vsimba/dmc-walker-run-v0 --device cuda \
   --storage-device cuda --n-envs 1 8 --warmup 200 --learn 200 2>&1 | tee "$OUT_DIR/gpu_learn_throughput.txt"
 
-# 3. The pipeline (issue 14): sequential, prefetch, overlap, overlap+prefetch; frames on the GPU if they fit.
+# 3. The pipeline (docs/guide/speed.md): sequential, prefetch, overlap, overlap+prefetch; frames on the GPU if they fit.
 timeout 330 python3 benchmarks/learn_throughput.py --env-id vsimba/dmc-walker-run-v0 --device cuda \
   --storage-device auto --n-envs 1 4 --overlap --prefetch --warmup 100 --learn 50 --rounds 2 2>&1 \
   | tee "$OUT_DIR/gpu_pipeline.txt"

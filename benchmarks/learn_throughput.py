@@ -1,6 +1,6 @@
 """
-Environment steps per second of the whole ``VSimbaSAC.learn()`` loop on a DMC pixel task, and where the time goes
-(issue 6), and what overlapping the env steps with the updates and prefetching batches win (issue 14).
+Environment steps per second of the whole ``VSimbaSAC.learn()`` loop on a DMC pixel task, and where the time goes,
+and what overlapping the env steps with the updates and prefetching batches win (docs/guide/speed.md).
 
 Each configuration trains ``VSimbaSAC("CnnPolicy")`` on the paper's env stack (``make_vsimba_env``: 84x84 frames,
 action repeat 2, frame stack 3, reward scaling): ``--warmup`` agent steps of uniformly random actions (no updates),

@@ -1,11 +1,11 @@
 """Learning check: ``VSimbaSAC("MlpPolicy", "Pendulum-v1")`` with no other argument, for 20k steps over several seeds.
 
-Target (issue "reward scaling by default"): a mean evaluation return of at least -200 at 20k steps over 3 seeds (SB3's
-tuned SAC reaches about -157). Everything is the default: the paper's hyperparameters, gamma 0.99 and the
-algorithm's own reward scaling (``reward_scaling="auto"``: the env is raw, so ``VSimbaSAC`` scales the rewards
-itself). ``--reward-scaling false`` runs the same agent without it, the failure this default fixes. Evaluation: 10
-deterministic episodes on a separate raw env; the returns are the Monitor's, in raw reward units. Prints the curve
-per seed and writes it as CSV.
+Target (of reward scaling by default, ``reward_scaling="auto"``): a mean evaluation return of at least -200 at 20k
+steps over 3 seeds (SB3's tuned SAC reaches about -157). Everything is the default: the paper's hyperparameters,
+gamma 0.99 and the algorithm's own reward scaling (``reward_scaling="auto"``: the env is raw, so ``VSimbaSAC``
+scales the rewards itself). ``--reward-scaling false`` runs the same agent without it, the failure this default
+fixes. Evaluation: 10 deterministic episodes on a separate raw env; the returns are the Monitor's, in raw reward
+units. Prints the curve per seed and writes it as CSV.
 
     python benchmarks/pendulum_learning.py --seeds 0 1 2 --out benchmarks/results/pendulum_learning.csv
 """

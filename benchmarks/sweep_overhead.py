@@ -1,6 +1,6 @@
 """
-Overhead and concurrency of `sb3-vsimba sweep` (issue 13): a sweep of N short runs against the same runs made one
-after another with `sb3-vsimba train`.
+Overhead and concurrency of `sb3-vsimba sweep` (docs/guide/sweeps.md): a sweep of N short runs against the same
+runs made one after another with `sb3-vsimba train`.
 
 1. The N runs one after another, each `sb3-vsimba train` with the sweep's own command line (`--num-threads` = all
    cores), in a fresh process: the reference time.

@@ -1,4 +1,4 @@
-"""SB3 callbacks of the paper's protocol: evaluation (docs/recipe.md, Evaluation protocol; issue 4)."""
+"""SB3 callbacks of the paper's protocol: evaluation (docs/recipe.md, Evaluation protocol)."""
 
 import csv
 import os

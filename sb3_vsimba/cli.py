@@ -1,21 +1,18 @@
-"""The ``sb3-vsimba`` command: ``train``, ``enjoy``, ``plot`` (issue 4) and ``sweep`` (issue 13, sb3_vsimba.sweep).
+"""The ``sb3-vsimba`` command: ``train``, ``enjoy``, ``plot`` (rl-zoo3's) and ``sweep`` (:mod:`sb3_vsimba.sweep`).
 
     sb3-vsimba train --env vsimba/dmc-cheetah-run-v0 --seed 0 -f logs -tb logs/tb   # rl-zoo3's flags, see train.py
     sb3-vsimba enjoy --env vsimba/dmc-cheetah-run-v0 -f logs -n 5 --video-folder videos
     sb3-vsimba plot logs --out figures
+    sb3-vsimba report sweeps/table1   # Table 1 and the compute claim beside the paper's (sb3_vsimba.report)
 
 Without the console script: ``python -m sb3_vsimba.cli ...``.
 """
 
 import argparse
 import os
-import sys
-import traceback
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NoReturn
 
 import numpy as np
 from huggingface_sb3 import EnvironmentName
@@ -24,12 +21,12 @@ from rl_zoo3.utils import StoreDict, get_model_path
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecVideoRecorder
 
-from sb3_vsimba.buffers import InsufficientMemoryError
-from sb3_vsimba.checkpoints import InsufficientDiskSpaceError
+from sb3_vsimba.console import DEBUG_ENV, run_command
 from sb3_vsimba.env_util import make_vsimba_env
-from sb3_vsimba.envs import ENV_IDS, RenderingUnavailableError, suite_info
-from sb3_vsimba.errors import InputNotFoundError, InvalidValueError, UsageError
+from sb3_vsimba.envs import ENV_IDS, suite_info
+from sb3_vsimba.errors import InputNotFoundError, InvalidValueError
 from sb3_vsimba.plots import SUCCESS_CRITERIA, plot_log_dir, read_run_args
+from sb3_vsimba.report import report
 from sb3_vsimba.sweep.cli import sweep
 from sb3_vsimba.train import ALGO, EVAL_SEED_OFFSET, register, train
 
@@ -211,50 +208,22 @@ def plot(argv: Sequence[str] | None = None) -> list[Path]:
     return written
 
 
-COMMANDS = {"train": train, "enjoy": enjoy, "plot": plot, "sweep": sweep}
-
-
-#: The exceptions that are mistakes in what the user asked for, not bugs: ``sb3-vsimba`` reports them on one line.
-USER_ERRORS: tuple[type[BaseException], ...] = (
-    UsageError,  # the command line, the YAML, a missing input or optional package (sb3_vsimba.errors)
-    RenderingUnavailableError,  # pre-flight: no OpenGL backend renders offscreen (names the packages to install)
-    InsufficientMemoryError,  # pre-flight: the replay buffer at full capacity does not fit in memory
-    InsufficientDiskSpaceError,  # pre-flight: the checkpoints do not fit on the disk
-)
-
-#: Set to 1 (or pass ``--debug``) to see the traceback of a user error.
-DEBUG_ENV = "SB3_VSIMBA_DEBUG"
-
-
-@contextmanager
-def _parser_errors_raise() -> Iterator[None]:
-    """Make argparse parsers raise :class:`~sb3_vsimba.errors.UsageError` instead of printing their usage and exiting.
-
-    Patched on the class because rl-zoo3 builds its parser inside ``rl_zoo3.train.train``, out of reach of a subclass.
-    """
-
-    def error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
-        raise UsageError(f"{message} (`{parser.prog} -h` lists the options)")
-
-    original = argparse.ArgumentParser.error
-    argparse.ArgumentParser.error = error  # type: ignore[method-assign,assignment]
-    try:
-        yield
-    finally:
-        argparse.ArgumentParser.error = original  # type: ignore[method-assign]
+COMMANDS = {"train": train, "enjoy": enjoy, "plot": plot, "sweep": sweep, "report": report}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``sb3-vsimba`` console script.
 
-    A user error (:data:`USER_ERRORS`) ends the command with one line on stderr, ``sb3-vsimba: error: MESSAGE``, and
-    exit status 2; ``--debug`` (anywhere on the command line) or ``SB3_VSIMBA_DEBUG=1`` prints its traceback first.
-    Any other exception is a bug and propagates with its traceback.
+    A user error (:data:`sb3_vsimba.console.USER_ERRORS`) ends the command with one line on stderr,
+    ``sb3-vsimba: error: MESSAGE``, and exit status 2; ``--debug`` (anywhere on the command line) or
+    ``SB3_VSIMBA_DEBUG=1`` prints its traceback first. Any other exception is a bug and propagates with its traceback.
 
     :param argv: command-line arguments (``sys.argv[1:]`` when ``None``)
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    run_command(_run, argv)
+
+
+def _run(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(
         prog="sb3-vsimba",
         description="Train (rl-zoo3 with V-Simba), replay and plot V-Simba agents. "
@@ -263,16 +232,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--debug", action="store_true", help=f"traceback of a user error (or set {DEBUG_ENV}=1)")
     parser.add_argument("command", choices=sorted(COMMANDS), help="what to do")
     parser.add_argument("args", nargs=argparse.REMAINDER, help="the command's arguments")
-    try:
-        with _parser_errors_raise():
-            args = parser.parse_args([arg for arg in argv if arg != "--debug"])
-            COMMANDS[args.command](args.args)
-    except USER_ERRORS as error:
-        if debug:
-            traceback.print_exc()
-        message = " ".join(str(error).split()) or type(error).__name__
-        print(f"sb3-vsimba: error: {message}", file=sys.stderr)
-        sys.exit(2)
+    args = parser.parse_args(argv)
+    COMMANDS[args.command](args.args)
 
 
 if __name__ == "__main__":

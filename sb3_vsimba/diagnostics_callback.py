@@ -1,4 +1,4 @@
-"""The paper's stability diagnostics measured during ``learn()`` (paper, Figure 2(b) and appendix A; issue 5).
+"""The paper's stability diagnostics measured during ``learn()`` (paper, Figure 2(b) and appendix A).
 
 :class:`DiagnosticsCallback` samples a replay batch every ``every_n_steps`` agent steps, runs
 :func:`compute_diagnostics` on it and logs the results to SB3's logger under ``diagnostics/`` (tensorboard, CSV,

@@ -2,7 +2,7 @@
 
 The ``sb3-vsimba`` command (:mod:`sb3_vsimba.cli`) prints a user error as one line, ``sb3-vsimba: error: ...``, and
 exits with status 2; any other exception is a bug and keeps its traceback. The user errors are :class:`UsageError`
-and its subclasses, plus the failed pre-flight checks that :data:`sb3_vsimba.cli.USER_ERRORS` lists.
+and its subclasses, plus the failed pre-flight checks that :data:`sb3_vsimba.console.USER_ERRORS` lists.
 
 The subclasses also derive from the builtin type that the raising function documents, so that ``except ValueError``
 and ``except FileNotFoundError`` keep working for Python callers.

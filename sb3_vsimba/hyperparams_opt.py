@@ -1,4 +1,4 @@
-"""The V-Simba search space for rl-zoo3's Optuna tuning (``sb3-vsimba train -optimize``; issue 4).
+"""The V-Simba search space for rl-zoo3's Optuna tuning (``sb3-vsimba train -optimize``; docs/guide/tuning.md).
 
 rl-zoo3 looks a sampler up in ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[algo]`` and, to rebuild the
 hyperparameters of a stored trial (``--storage ... --study-name ... --trial-id N``), a converter in

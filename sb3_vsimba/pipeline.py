@@ -1,5 +1,5 @@
-"""The parts of ``learn()`` that run beside one another (issue 14): env steps overlapped with the updates, replay
-batches prefetched during the updates, and replay loading that never holds two buffers.
+"""The parts of ``learn()`` that run beside one another (docs/guide/speed.md): env steps overlapped with the updates,
+replay batches prefetched during the updates, and replay loading that never holds two buffers.
 
 SB3's off-policy loop runs one thing at a time: choose an action, step the envs (physics and rendering), store the
 transition, sample a batch, update. :class:`PipelineMixin` adds to an off-policy algorithm
@@ -65,7 +65,7 @@ class PipelineMixin(OffPolicyAlgorithm):
     prefetch: bool = False
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_prefetch_executor", "_overlap_reported"]
+        return [*super()._excluded_save_params(), "_prefetch_executor", "_overlap_reported", "_nothing_overlaps_env"]
 
     def overlaps_env_steps(self) -> bool:
         """
@@ -219,8 +219,10 @@ class PipelineMixin(OffPolicyAlgorithm):
         return self
 
     def _warn_if_nothing_overlaps(self) -> None:
+        """Warn that a ``DummyVecEnv`` overlaps nothing, once per model and env: not at every ``learn()`` call."""
         assert self.env is not None
-        if isinstance(self.env.unwrapped, DummyVecEnv):
+        if isinstance(self.env.unwrapped, DummyVecEnv) and getattr(self, "_nothing_overlaps_env", None) is not self.env:
+            self._nothing_overlaps_env = self.env
             warnings.warn(
                 "overlap_env=True with a DummyVecEnv: its envs step inside step_wait, after the update, so nothing "
                 "overlaps (the run is still correct). Use SubprocVecEnv (e.g. make_vsimba_env(..., "

@@ -1,4 +1,4 @@
-"""``python -m sb3_vsimba.train`` (``sb3-vsimba train``): rl-zoo3's trainer with ``vsimba_sac`` registered (issue 4).
+"""``python -m sb3_vsimba.train`` (``sb3-vsimba train``): rl-zoo3's trainer with ``vsimba_sac`` registered.
 
 Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--eval-episodes``, ``--save-freq``,
 ``-tb``, ``-f``, ``--hyperparams``, ``-P``, ``-optimize``, ``--storage``, ``--study-name``, ...). What differs from
@@ -10,7 +10,7 @@ Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--ev
 - a ``vsimba/...`` env is built by :func:`~sb3_vsimba.make_vsimba_env`, see :class:`VSimbaExperimentManager`;
 - evaluation uses :class:`~sb3_vsimba.callbacks.VSimbaEvalCallback` (success at any step, env-step x-axis, CSV);
 - ``-optimize`` samples the V-Simba search space of :mod:`sb3_vsimba.hyperparams_opt`;
-- crash-safe checkpoints (issue 7, :mod:`sb3_vsimba.checkpoints`) in ``<run>/checkpoints``, on by default for runs of
+- crash-safe checkpoints (:mod:`sb3_vsimba.checkpoints`) in ``<run>/checkpoints``, on by default for runs of
   :data:`LONG_RUN_STEPS` agent steps or more: ``--checkpoint-freq N`` (agent steps; 0 turns them off),
   ``--keep-checkpoints K`` (default 2); ``--resume RUN_DIR`` continues the run in ``RUN_DIR`` (a folder
   ``<log-folder>/<algo>/<env>_<n>``) from its newest complete checkpoint, given the run's own command line.
@@ -78,7 +78,7 @@ def _zoo_hyperparams_dir() -> Path:
 #: This package's rl-zoo3 configuration folder, one YAML per algorithm (``zoo_hyperparams/`` of the repository).
 ZOO_HYPERPARAMS = _zoo_hyperparams_dir()
 
-#: The small DMC tasks that a CPU user tries first (issue 8), configured beside the paper's 29 tasks.
+#: The small DMC tasks that a CPU user tries first (docs/quickstart.md), configured beside the paper's 29 tasks.
 DEMO_TASKS: tuple[str, ...] = tuple(
     f"vsimba/dmc-{task}-v0"
     for task in ("cartpole-balance", "cartpole-swingup", "cup-catch", "finger-spin", "walker-walk")
@@ -474,6 +474,6 @@ def train(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    from sb3_vsimba.cli import main  # `sb3-vsimba train`, with its one-line user errors
+    from sb3_vsimba.console import run_command  # `sb3-vsimba train`'s one-line user errors, without the CLI
 
-    main(["train", *sys.argv[1:]])
+    run_command(train)

@@ -10,7 +10,8 @@ import pytest
 
 from sb3_vsimba.buffers import InsufficientMemoryError
 from sb3_vsimba.checkpoints import InsufficientDiskSpaceError
-from sb3_vsimba.cli import USER_ERRORS, main
+from sb3_vsimba.cli import main
+from sb3_vsimba.console import USER_ERRORS
 from sb3_vsimba.envs import RenderingUnavailableError
 from sb3_vsimba.errors import InputNotFoundError, InvalidValueError, MissingExtraError, UsageError
 

@@ -1,5 +1,5 @@
 """The documentation site: ``make docs``'s build passes with warnings as errors, and the API reference documents
-every public class and function (issue 11)."""
+every public class and function."""
 
 from __future__ import annotations
 

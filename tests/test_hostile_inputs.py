@@ -1,4 +1,4 @@
-"""Hostile inputs (issue 7), property-based: the frame stack, the reward scaler and the replay buffer under random
+"""Hostile inputs, property-based: the frame stack, the reward scaler and the replay buffer under random
 episode lengths, terminations and truncations, extreme rewards, empty buffers, batches larger than the data, and
 wrong dtypes and shapes. Each case either matches a plain reference or raises a clear error, and an input the
 buffer refuses leaves its stored data exactly as it was.

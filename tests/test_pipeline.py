@@ -1,9 +1,10 @@
-"""Overlapped env stepping, prefetched batches and replay loading (sb3_vsimba.pipeline, issue 14), against SB3's
-sequential loop and the plain sampler."""
+"""Overlapped env stepping, prefetched batches and replay loading (sb3_vsimba.pipeline, docs/guide/speed.md),
+against SB3's sequential loop and the plain sampler."""
 
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -224,6 +225,13 @@ def test_overlap_refuses_episode_rollouts_and_warns_without_workers() -> None:
     with pytest.raises(ValueError, match="train_freq counted in steps"):
         model.learn(5)
     model = tiny_model(stacked(), overlap_env=True)
+    with pytest.warns(UserWarning, match="DummyVecEnv: its envs step inside step_wait"):
+        model.learn(2)
+    with warnings.catch_warnings(record=True) as caught:  # once per model and env, not at every learn()
+        warnings.simplefilter("always")
+        model.learn(2, reset_num_timesteps=False)
+    assert not [w for w in caught if "DummyVecEnv: its envs step" in str(w.message)]
+    model.set_env(stacked())
     with pytest.warns(UserWarning, match="DummyVecEnv: its envs step inside step_wait"):
         model.learn(2)
 

@@ -1,5 +1,5 @@
-"""Every keyword of SB3's ``SAC`` and ``SACPolicy`` works with VSimbaSAC or fails with a clear error (issue 12;
-docs/guide/sac_compat.md), and the paper's defaults are unchanged."""
+"""Every keyword of SB3's ``SAC`` and ``SACPolicy`` works with VSimbaSAC or fails with a clear error
+(docs/guide/sac_compat.md), and the paper's defaults are unchanged."""
 
 import hashlib
 import inspect
@@ -63,8 +63,8 @@ def test_every_sb3_keyword_is_in_the_signature(sb3_class, ours):
 
 
 # Names, shapes and optimiser parameter lists of VSimbaSAC("CnnPolicy", env) for (9, 84, 84) images and 6 actions,
-# hashed with the code before issue 12 (see _digest).
-BEFORE_ISSUE_12 = {
+# hashed with the code from before every SAC keyword was supported (see _digest).
+BEFORE_SAC_KEYWORDS = {
     "architecture": "e77c26e3bb2af16e",
     "actor_optimizer": "e08f4c7b308c72f3",
     "critic_optimizer": "b415c38991448aa9",
@@ -108,12 +108,12 @@ def test_paper_defaults_are_unchanged(one_torch_thread, action_dim):
         assert {k: optimizer.defaults[k] for k in PAPER_ADAMW} == PAPER_ADAMW
         assert len(optimizer.param_groups) == 1
         if action_dim == 6:
-            assert _digest([names[id(p)] for p in optimizer.param_groups[0]["params"]]) == BEFORE_ISSUE_12[name]
+            assert _digest([names[id(p)] for p in optimizer.param_groups[0]["params"]]) == BEFORE_SAC_KEYWORDS[name]
     assert ids(model.actor.optimizer.param_groups[0]["params"]) == ids(policy.actor_parameters())
     assert ids(model.critic.optimizer.param_groups[0]["params"]) == ids(policy.critic.parameters())
     if action_dim == 6:
         architecture = [f"{n}:{tuple(p.shape)}" for n, p in policy.named_parameters()]
-        assert _digest(architecture) == BEFORE_ISSUE_12["architecture"]
+        assert _digest(architecture) == BEFORE_SAC_KEYWORDS["architecture"]
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,4 @@
-"""SB3's own SAC tests, run against VSimbaSAC (issue 12; docs/guide/sac_compat.md).
+"""SB3's own SAC tests, run against VSimbaSAC (docs/guide/sac_compat.md).
 
 The pinned SB3 sdist is downloaded from the package index (its test files are not copied into this repository), the
 test files below are extracted, a ``conftest.py`` puts ``VSimbaSAC`` in ``stable_baselines3.SAC``'s place, and

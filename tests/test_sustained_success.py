@@ -1,4 +1,4 @@
-"""Adroit's two success rates (issue 13, part 6): success at any step, and DrM / VRL3's sustained criterion (the
+"""Adroit's two success rates (docs/recipe.md): success at any step, and DrM / VRL3's sustained criterion (the
 goal held on more than N env steps of the episode), from the wrappers through the evaluation files to the table."""
 
 import csv

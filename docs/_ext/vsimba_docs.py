@@ -228,7 +228,7 @@ def _load_benchmark_script(app: Sphinx, name: str) -> ModuleType:
 
 
 def plot_pendulum_learning(app: Sphinx, csv_path: Path, png_path: Path) -> None:
-    """Evaluation return per seed and their mean against env steps, with the issue's -200 target."""
+    """Evaluation return per seed and their mean against env steps, with the -200 target of benchmarks/README.md."""
     from matplotlib.figure import Figure
 
     rows = read_csv(csv_path)

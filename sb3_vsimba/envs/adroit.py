@@ -47,7 +47,7 @@ def make_adroit_env(
         the images (docs/recipe.md, Headless rendering)
     :param render_mode: must be ``"rgb_array"`` (pixels come from ``render()``)
     :param episode_length: simulator steps per episode (``None``: gymnasium-robotics' 200 for every task; the
-        ``pen-v0`` of the DrM / VRL3 code that the paper compares against has 100, README "Reproducing the paper")
+        ``pen-v0`` of the DrM / VRL3 code that the paper compares against has 100, docs/guide/sweeps.md)
     :return: the pixel env
     """
     check_render_mode(render_mode)

@@ -97,7 +97,7 @@ class EpisodeSuccess(gym.Wrapper):
 
     With ``sustained_steps``, every info also carries ``"is_sustained_success"``: whether success held on
     more than ``sustained_steps`` env steps of the episode so far (counted through :class:`ActionRepeat`'s
-    ``"success_steps"``), the criterion of the DrM / VRL3 Adroit evaluation code (issue 13).
+    ``"success_steps"``), the criterion of the DrM / VRL3 Adroit evaluation code (docs/recipe.md).
 
     :param env: the environment to wrap (its infos carry ``"success"``)
     :param sustained_steps: env steps with success that a sustained success must exceed (``None``: not recorded)

@@ -1,4 +1,5 @@
-"""``sb3-vsimba sweep``: the paper's protocol (tasks x seeds x variants) as ``sb3-vsimba train`` runs on Ray (issue 13).
+"""``sb3-vsimba sweep``: the paper's protocol (tasks x seeds x variants) as ``sb3-vsimba train`` runs on Ray
+(docs/guide/sweeps.md).
 
 - :mod:`~sb3_vsimba.sweep.grid`: the grid, the variants, each run's command and resource estimate (no Ray);
 - :mod:`~sb3_vsimba.sweep.state`: the sweep's files under ``--storage`` and the status table (no Ray);

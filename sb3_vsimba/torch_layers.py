@@ -64,7 +64,25 @@ def make_layer_norm(dim: int, use_layer_norm: bool = True, affine: bool = True, 
     return nn.LayerNorm(dim, eps=eps, elementwise_affine=affine)
 
 
-class ChannelLayerNorm(nn.Module):
+class InputNorm(nn.Module):
+    """A normalisation around ``self.norm`` whose scale and bias the encoder can fold into the stem convolution: it
+    exposes them and the number of channels it outputs; each subclass's ``standardize(x, scale, offset)`` is the
+    normalisation of ``x / scale - offset`` before them."""
+
+    norm: nn.LayerNorm | nn.GroupNorm
+    #: Channels of the output (the stem convolution's input).
+    out_channels: int
+
+    @property
+    def weight(self) -> nn.Parameter | None:
+        return self.norm.weight
+
+    @property
+    def bias(self) -> nn.Parameter | None:
+        return self.norm.bias
+
+
+class ChannelLayerNorm(InputNorm):
     """LayerNorm over the channel axis at each pixel of an ``(N, C, H, W)`` map.
 
     On a ``channels_last`` input the NHWC permutation is a free view, so the normalisation runs without
@@ -82,18 +100,7 @@ class ChannelLayerNorm(nn.Module):
     def __init__(self, num_channels: int, affine: bool = True, eps: float = 1e-6):
         super().__init__()
         self.norm = nn.LayerNorm(num_channels, eps=eps, elementwise_affine=affine)
-
-    @property
-    def out_channels(self) -> int:
-        return self.norm.normalized_shape[0]
-
-    @property
-    def weight(self) -> nn.Parameter | None:
-        return self.norm.weight
-
-    @property
-    def bias(self) -> nn.Parameter | None:
-        return self.norm.bias
+        self.out_channels = num_channels
 
     def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
         """The normalisation of ``x / scale - offset`` before the affine, computed from ``x`` itself: a LayerNorm
@@ -111,7 +118,7 @@ class ChannelLayerNorm(nn.Module):
         return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
-class ShiftChannelLayerNorm(nn.Module):
+class ShiftChannelLayerNorm(InputNorm):
     """The paper's shift-and-LayerNorm on images (paper, section 4.1, footnote; SimbaV2's "shift"): the constant
     ``shift`` is appended to each pixel's channels, then a LayerNorm over the ``C + 1`` values; the output has
     ``C + 1`` channels (``input_normalization="shift"``).
@@ -133,18 +140,7 @@ class ShiftChannelLayerNorm(nn.Module):
         super().__init__()
         self.shift = shift
         self.norm = nn.LayerNorm(num_channels + 1, eps=eps, elementwise_affine=affine)
-
-    @property
-    def out_channels(self) -> int:
-        return self.norm.normalized_shape[0]
-
-    @property
-    def weight(self) -> nn.Parameter | None:
-        return self.norm.weight
-
-    @property
-    def bias(self) -> nn.Parameter | None:
-        return self.norm.bias
+        self.out_channels = num_channels + 1
 
     def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
         """The normalisation of ``[x / scale - offset, shift]`` before the affine, computed as that of
@@ -166,7 +162,7 @@ class ShiftChannelLayerNorm(nn.Module):
         return self.norm(th.cat([hwc, hwc.new_full((*hwc.shape[:-1], 1), self.shift)], dim=-1)).permute(0, 3, 1, 2)
 
 
-class FrameLayerNorm(nn.Module):
+class FrameLayerNorm(InputNorm):
     """LayerNorm over each sample's whole ``(C, H, W)`` input, with a learnable scale and bias per channel
     (``GroupNorm`` with one group; ``input_normalization="frame"``).
 
@@ -182,18 +178,7 @@ class FrameLayerNorm(nn.Module):
     def __init__(self, num_channels: int, affine: bool = True, eps: float = 1e-6):
         super().__init__()
         self.norm = nn.GroupNorm(1, num_channels, eps=eps, affine=affine)
-
-    @property
-    def out_channels(self) -> int:
-        return self.norm.num_channels
-
-    @property
-    def weight(self) -> nn.Parameter | None:
-        return self.norm.weight
-
-    @property
-    def bias(self) -> nn.Parameter | None:
-        return self.norm.bias
+        self.out_channels = num_channels
 
     def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
         """The normalisation of ``x / scale - offset`` before the affine: that of ``x`` with epsilon
@@ -211,7 +196,7 @@ class FrameLayerNorm(nn.Module):
 
 
 #: The encoder's image input normalisations (``input_normalization``; docs/recipe.md, Encoder).
-IMAGE_INPUT_NORMALIZATIONS: dict[str, type[nn.Module]] = {
+IMAGE_INPUT_NORMALIZATIONS: dict[str, type[InputNorm]] = {
     "channel": ChannelLayerNorm,
     "shift": ShiftChannelLayerNorm,
     "frame": FrameLayerNorm,
@@ -430,7 +415,7 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         self.input_norm: nn.Module = nn.Identity()
         if self.input_normalization is not None:
             self.input_norm = IMAGE_INPUT_NORMALIZATIONS[self.input_normalization](n_channels, affine=layer_norm_affine)
-        stem_in = getattr(self.input_norm, "out_channels", n_channels)
+        stem_in = self.input_norm.out_channels if isinstance(self.input_norm, InputNorm) else n_channels
         self.stem = nn.Conv2d(stem_in, hidden_channels, kernel_size=3, stride=2, padding=1)
         self.stem_norm = make_channel_norm(hidden_channels, use_layer_norm, layer_norm_affine)
         self.stem_pool = nn.MaxPool2d(kernel_size=2, stride=2)

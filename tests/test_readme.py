@@ -28,7 +28,7 @@ MOVED_TABLES: list[tuple[str, str, list[str]]] = [
         "| Table 1 row | switch |",
         [
             "(a) no normalization layers",
-            "(b) no input normalization (image and action input LayerNorms)",
+            "(b) no input normalization (image and action input normalisations)",
             "(c) LayerNorm without \N{GREEK SMALL LETTER GAMMA}, \N{GREEK SMALL LETTER BETA}",
             "(d) no residual connections",
             "(e) no weight decay",

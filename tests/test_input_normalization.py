@@ -143,7 +143,6 @@ def test_auto_rule_on_each_observation_kind(tmp_path):
 
 
 def test_paper_envs_keep_the_channel_layer_norm():
-    pytest.importorskip("dm_control")
     from sb3_vsimba import make_vsimba_env
 
     venv, gamma = make_vsimba_env("vsimba/dmc-cartpole-swingup-v0")

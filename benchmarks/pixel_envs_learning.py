@@ -15,11 +15,15 @@ Envs (all solvable only from pixels):
 Every agent gets the same settings: batch 64, 500 uniformly random steps, a 10k buffer, gamma 0.9 on the squares and
 0.99 on the pendulum, the rest its defaults (V-Simba's paper defaults, SB3's SAC defaults). The final score is the
 mean return of 10 deterministic episodes on a separately seeded env. ``auto`` is what ``VSimbaSAC("CnnPolicy", env)``
-picks on these envs (they are not the paper's ``vsimba/`` envs): ``"frame"``.
+picks on these envs (they are not the paper's ``vsimba/`` envs): ``"frame"``. ``frame-lr3e-4`` is ``"frame"`` at SB3
+SAC's learning rate (3e-4, V-Simba's is 1e-4), to tell the normalisation's share of a gap to stock SAC from the
+learning rate's.
 
-    python benchmarks/pixel_envs_learning.py --steps 4000 --jobs 2 --out benchmarks/results/pixel_envs_learning.csv
+    python benchmarks/pixel_envs_learning.py --steps 3000 --jobs 2 --out benchmarks/results/pixel_envs_learning.csv
+    python benchmarks/pixel_envs_learning.py --table benchmarks/results/pixel_envs_learning*.csv
 
-Each run is one process with one torch thread (``--jobs`` at once).
+Each run is one process with one torch thread (``--jobs`` at once). ``--table`` prints the table of earlier runs'
+CSVs (several seeds: mean, standard deviation and count) without training.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ import gymnasium as gym
 import numpy as np
 
 ENVS = ("square-gray", "square-colour", "square-mono", "inverted-pendulum")
-AGENTS = ("sb3-sac", "channel", "shift", "frame", "auto")
+AGENTS = ("sb3-sac", "channel", "shift", "frame", "auto", "frame-lr3e-4")
 SIZE, SQUARE, EPISODE = 40, 8, 40
 
 
@@ -108,6 +112,10 @@ def run_one(env_name: str, agent: str, steps: int, seed: int) -> dict:
     start = time.time()
     if agent == "sb3-sac":
         model = SAC("CnnPolicy", env, **common)
+    elif agent == "frame-lr3e-4":
+        model = VSimbaSAC(
+            "CnnPolicy", env, policy_kwargs={"input_normalization": "frame"}, learning_rate=3e-4, **common
+        )
     else:
         policy_kwargs = {} if agent == "auto" else {"input_normalization": agent}
         model = VSimbaSAC("CnnPolicy", env, policy_kwargs=policy_kwargs, **common)
@@ -137,17 +145,21 @@ def random_return(env_name: str, seed: int, episodes: int = 10) -> float:
         _, reward, done, _ = env.step(np.array([env.action_space.sample()]))
         total += float(reward[0])
         done_episodes += int(done[0])
+    env.close()
     return total / episodes
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, one process and one torch thread each")
     parser.add_argument("--out", default=None, help="CSV of the results")
+    parser.add_argument(
+        "--table", nargs="+", metavar="CSV", help="print the table of earlier runs' CSVs, train nothing"
+    )
     parser.add_argument("--one", nargs=3, metavar=("ENV", "AGENT", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
@@ -167,24 +179,45 @@ def main() -> None:
         print(f"{env_name:18s} {agent:8s} seed {seed}: {row['mean_return']:>8s} ({row['train_seconds']} s)", flush=True)
         return row
 
-    jobs = [(e, a, s) for e in args.envs for s in args.seeds for a in args.agents]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(launch, jobs))
-    randoms = {e: random_return(e, args.seeds[0]) for e in args.envs}
-    print(f"\nMean return of 10 deterministic episodes after {args.steps} env steps (seeds {args.seeds}):\n")
-    print("| env | random | " + " | ".join(args.agents) + " |")
-    print("|---|---|" + "---|" * len(args.agents))
-    for env_name in args.envs:
+    if args.table:
+        rows = []
+        for path in args.table:
+            with open(path, newline="") as f:
+                rows.extend(csv.DictReader(f))
+    else:
+        jobs = [(e, a, s) for e in args.envs for s in args.seeds for a in args.agents]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            rows = list(pool.map(launch, jobs))
+        if args.out:
+            with open(args.out, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+    print_table(rows)
+
+
+def print_table(rows: list[dict]) -> None:
+    """The mean return per env and agent over the rows' seeds (with the seeds' standard deviation when several),
+    beside the mean return of random actions over the same seeds' evaluation envs."""
+    envs = [e for e in ENVS if any(r["env"] == e for r in rows)]
+    agents = [a for a in AGENTS if any(r["agent"] == a for r in rows)]
+    steps = sorted({int(r["steps"]) for r in rows})
+    print(f"\nMean return of 10 deterministic episodes after {', '.join(map(str, steps))} env steps, over seeds:\n")
+    print("| env | random | " + " | ".join(agents) + " |")
+    print("|---|---|" + "---|" * len(agents))
+    for env_name in envs:
+        seeds = sorted({int(r["seed"]) for r in rows if r["env"] == env_name})
         cells = []
-        for agent in args.agents:
+        for agent in agents:
             values = [float(r["mean_return"]) for r in rows if r["env"] == env_name and r["agent"] == agent]
-            cells.append(f"{np.mean(values):.2f}")
-        print(f"| {env_name} | {randoms[env_name]:.2f} | " + " | ".join(cells) + " |")
-    if args.out:
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+            if not values:
+                cells.append("not run")
+            elif len(values) == 1:
+                cells.append(f"{values[0]:.2f}")
+            else:
+                cells.append(f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f} ({len(values)})")
+        random_mean = np.mean([random_return(env_name, seed) for seed in seeds])
+        print(f"| {env_name} | {random_mean:.2f} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

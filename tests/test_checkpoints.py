@@ -3,7 +3,7 @@
 pre-flight.
 
 Run as a script, this file is the training process that the SIGKILL test kills:
-``python tests/test_checkpoints.py RUN_DIR TOTAL_STEPS [--resume] [--pause-at-commit K]``.
+``python tests/test_checkpoints.py RUN_DIR TOTAL_STEPS [--resume] [--pause-at-commit K] [--pause-at-step N]``.
 """
 
 from __future__ import annotations
@@ -117,8 +117,16 @@ class PausingCheckpoints(ResumableCheckpointCallback):
 
 
 class PrintSteps(BaseCallback):
+    """Prints each step; step ``pause_at`` sleeps after printing, so that a kill lands there whatever the speed."""
+
+    def __init__(self, pause_at: int | None = None) -> None:
+        super().__init__()
+        self.pause_at = pause_at
+
     def _on_step(self) -> bool:
         print(f"step {self.num_timesteps}", flush=True)
+        if self.num_timesteps == self.pause_at:
+            time.sleep(600)
         return True
 
 
@@ -196,11 +204,12 @@ def train_run(
     n_envs: int = 1,
     stop_at: int | None = None,
     print_steps: bool = False,
+    pause_at_step: int | None = None,
     **kwargs: Any,
 ) -> tuple[VSimbaSAC, list[BaseCallback]]:
     """A fresh run to ``total`` steps, or the run in ``run_dir`` resumed; ``stop_at`` crashes it there."""
     callbacks = make_callbacks(run_dir, n_envs, **kwargs)
-    extra = [PrintSteps()] if print_steps else []
+    extra = [PrintSteps(pause_at_step)] if print_steps else []
     if resumed:
         model = resume(run_dir / "checkpoints", make_env(n_envs), total, callback=callbacks + extra)
     else:
@@ -412,6 +421,20 @@ def read_until(process: subprocess.Popen, *words: str) -> str:
     raise AssertionError(f"exit code {process.wait()} before {words}: {process.log.read_text()[-3000:]}")
 
 
+def read_until_each(process: subprocess.Popen, *prefixes: tuple[str, ...]) -> list[str]:
+    """Read the process's output until a line that starts with each of ``prefixes``, in any order (the writer
+    thread's lines interleave with the loop's); return the first such line of each."""
+    assert process.stdout is not None
+    found: dict[tuple[str, ...], str] = {}
+    for line in process.stdout:
+        for words in prefixes:
+            if words not in found and tuple(line.split()[: len(words)]) == words:
+                found[words] = line.strip()
+        if len(found) == len(prefixes):
+            return [found[words] for words in prefixes]
+    raise AssertionError(f"exit code {process.wait()} before {prefixes}: {process.log.read_text()[-3000:]}")
+
+
 def kill(process: subprocess.Popen) -> None:
     process.send_signal(signal.SIGKILL)
     assert process.wait(timeout=60) == -signal.SIGKILL
@@ -429,6 +452,7 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
     first = start(tmp_path / "run", total, "--keep-last", "2", "--pause-at-commit", "2")
     read_until(first, "committing")
     pending = read_until(first, "committing").split()[1]
+    pending_steps = int(pending.split("_")[1])
     kill(first)
     folder = tmp_path / "run" / "checkpoints"
     (tmp_dir,) = folder.glob(f"{ckpt.TMP_PREFIX}{pending}-*")
@@ -437,14 +461,15 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
     assert complete.path.name != pending and latest_checkpoint(folder) == complete
     kept = digest(complete.path)
 
-    # Kill 2: resumed, then killed in the middle of a rollout, a few steps after its first checkpoint.
-    second = start(tmp_path / "run", total, "--keep-last", "2", "--resume")
-    written = int(read_until(second, "committed").split()[1].split("_")[1])
-    killed_at = int(read_until(second, "step", str(written + 7)).split()[1])
+    # Kill 2: resumed, then killed in the middle of a rollout, a few steps after its first checkpoint (paused
+    # there: a run left going while the test reads its output could write more checkpoints and drop the kept one).
+    second = start(tmp_path / "run", total, "--keep-last", "2", "--resume", "--pause-at-step", str(pending_steps + 7))
+    committed, paused = read_until_each(second, ("committed",), ("step", str(pending_steps + 7)))
+    written, killed_at = int(committed.split()[1].split("_")[1]), int(paused.split()[1])
     kill(second)
     assert not list(folder.glob(f"{ckpt.TMP_PREFIX}*")), "the killed writer's folder is removed at restart"
     assert digest(complete.path) == kept, "an existing checkpoint is never rewritten"
-    assert written == int(pending.split("_")[1]) < killed_at and latest_checkpoint(folder).num_timesteps == written
+    assert written == pending_steps < killed_at and latest_checkpoint(folder).num_timesteps == written
 
     third = start(tmp_path / "run", total, "--keep-last", "2", "--resume")
     assert third.wait(timeout=600) == 0, third.log.read_text()[-3000:]
@@ -571,6 +596,7 @@ def main() -> None:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--keep-last", type=int, default=10)
     parser.add_argument("--pause-at-commit", type=int)
+    parser.add_argument("--pause-at-step", type=int)
     args = parser.parse_args()
     th.set_num_threads(1)
     model, _ = train_run(
@@ -580,6 +606,7 @@ def main() -> None:
         print_steps=True,
         keep_last=args.keep_last,
         pause_at_commit=args.pause_at_commit,
+        pause_at_step=args.pause_at_step,
     )
     with open(args.run_dir / "final.pkl", "wb") as file:
         pickle.dump(snapshot(model), file)

@@ -76,7 +76,9 @@ def test_readme_is_short_and_in_order() -> None:
         *("Install", "Usage", "Features", "Citing", "Development"),
     ]
     assert text.index("![") < text.index("## Set-up"), "the figure comes before the set-up"
-    assert "make demo" in text and "make test" in text and "4 min 21 s" in text and "9 min 13 s" in text
+    # The two set-up commands with measured times, the same rows as the installation page's measurements.
+    rows = re.findall(r"^\| `make (?:demo|test)` \| \d+ min \d+ s \|.*$", text, flags=re.MULTILINE)
+    assert len(rows) == 2 and all(row in (REPO / "docs" / "installation.md").read_text() for row in rows)
 
 
 def test_readme_links_resolve() -> None:

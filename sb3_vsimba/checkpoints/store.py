@@ -39,6 +39,7 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
 from sb3_vsimba.buffers import FrameStackReplayBuffer, PickledFrames
+from sb3_vsimba.checkpoints.layout import _fsync
 
 CHUNK_DIR = "replay_chunks"
 REPLAY_STATE_FILE = "replay_state.pkl"
@@ -422,7 +423,7 @@ class ReplayStore:
                 if not piece.copied:
                     snapshot._advance(piece.ring, stop - start)
             snapshot._finish()
-            _fsync_dir(self.chunk_dir)
+            _fsync(self.chunk_dir)
             state_size, state_sha = write_file(folder / REPLAY_STATE_FILE, snapshot.state)
             arrays = {}
             for name, ring in snapshot.rings.items():
@@ -480,15 +481,7 @@ class ReplayStore:
         for path in self.chunk_dir.iterdir():
             if f"{CHUNK_DIR}/{path.name}" not in used:
                 path.unlink(missing_ok=True)
-        _fsync_dir(self.chunk_dir)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        _fsync(self.chunk_dir)
 
 
 def read_verified(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:

@@ -40,7 +40,15 @@ import gymnasium as gym
 import numpy as np
 
 ENVS = ("square-gray", "square-colour", "square-mono", "inverted-pendulum")
-AGENTS = ("sb3-sac", "channel", "shift", "frame", "auto", "frame-lr3e-4")
+#: The keyword arguments of ``VSimbaSAC`` per agent (``sb3-sac``: SB3's ``SAC`` with none).
+VSIMBA_AGENTS: dict[str, dict] = {
+    "channel": {"policy_kwargs": {"input_normalization": "channel"}},
+    "shift": {"policy_kwargs": {"input_normalization": "shift"}},
+    "frame": {"policy_kwargs": {"input_normalization": "frame"}},
+    "auto": {},
+    "frame-lr3e-4": {"policy_kwargs": {"input_normalization": "frame"}, "learning_rate": 3e-4},
+}
+AGENTS = ("sb3-sac", *VSIMBA_AGENTS)
 SIZE, SQUARE, EPISODE = 40, 8, 40
 
 
@@ -112,13 +120,8 @@ def run_one(env_name: str, agent: str, steps: int, seed: int) -> dict:
     start = time.time()
     if agent == "sb3-sac":
         model = SAC("CnnPolicy", env, **common)
-    elif agent == "frame-lr3e-4":
-        model = VSimbaSAC(
-            "CnnPolicy", env, policy_kwargs={"input_normalization": "frame"}, learning_rate=3e-4, **common
-        )
     else:
-        policy_kwargs = {} if agent == "auto" else {"input_normalization": agent}
-        model = VSimbaSAC("CnnPolicy", env, policy_kwargs=policy_kwargs, **common)
+        model = VSimbaSAC("CnnPolicy", env, **VSIMBA_AGENTS[agent], **common)
     model.learn(steps)
     seconds = time.time() - start
     mean, std = evaluate_policy(model, make_env(env_name, seed + 1000), n_eval_episodes=10, deterministic=True)
@@ -201,8 +204,10 @@ def print_table(rows: list[dict]) -> None:
     beside the mean return of random actions over the same seeds' evaluation envs."""
     envs = [e for e in ENVS if any(r["env"] == e for r in rows)]
     agents = [a for a in AGENTS if any(r["agent"] == a for r in rows)]
-    steps = sorted({int(r["steps"]) for r in rows})
-    print(f"\nMean return of 10 deterministic episodes after {', '.join(map(str, steps))} env steps, over seeds:\n")
+    steps = {int(r["steps"]) for r in rows}
+    if len(steps) > 1:
+        raise SystemExit(f"the rows have different budgets ({sorted(steps)} env steps): give one budget's CSVs")
+    print(f"\nMean return of 10 deterministic episodes after {steps.pop()} env steps, over seeds:\n")
     print("| env | random | " + " | ".join(agents) + " |")
     print("|---|---|" + "---|" * len(agents))
     for env_name in envs:

@@ -414,11 +414,7 @@ def start(run_dir: Path, total: int, *args: str) -> subprocess.Popen:
 
 def read_until(process: subprocess.Popen, *words: str) -> str:
     """Read the process's output until a line that starts with ``words``; return that line."""
-    assert process.stdout is not None
-    for line in process.stdout:
-        if line.split()[: len(words)] == list(words):
-            return line.strip()
-    raise AssertionError(f"exit code {process.wait()} before {words}: {process.log.read_text()[-3000:]}")
+    return read_until_each(process, words)[0]
 
 
 def read_until_each(process: subprocess.Popen, *prefixes: tuple[str, ...]) -> list[str]:

@@ -373,25 +373,23 @@ def test_sigkilled_worker_and_run_are_retried_from_their_checkpoint(tmp_path, ra
     assert json.loads((run.folder / DONE_FILE).read_text())["attempts"] == 3
 
 
-def _interruptible() -> None:
-    """In a child before exec: SIGINT at its default, which Python turns into KeyboardInterrupt (a test started in
-    the background by a non-interactive shell ignores SIGINT, and exec would pass that on)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+@pytest.fixture
+def interruptible_children():
+    """Children that turn SIGINT into KeyboardInterrupt. Run as a background job of a non-interactive shell, this
+    process ignores SIGINT, and exec passes an ignored signal on to every child; a handled one it resets to the
+    default, which the child's Python turns into KeyboardInterrupt."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("interruptible_children")
 def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys):
     storage = tmp_path / "sweep"
     command, run = _tiny_sweep(storage)
     env = {**os.environ, **ONE_THREAD}
-    sweep_process = subprocess.Popen(
-        command,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        preexec_fn=_interruptible,
-    )
+    sweep_process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     _wait(lambda: _checkpoint_written(run, 125), sweep_process)
     pid = read_json(run.folder / RUN_FILE)["pid"]
     sweep_process.send_signal(signal.SIGINT)
@@ -455,28 +453,23 @@ def _tiny_run(storage: Path) -> RunSpec:
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.usefixtures("interruptible_children")
 def test_an_interrupted_train_that_exits_0_is_retried_not_done(tmp_path, monkeypatch):
     """rl-zoo catches the KeyboardInterrupt of a SIGINT, saves the model and exits 0: the attempt is a failure
     (Ray retries it from the checkpoint), not the end of the run."""
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     run = _tiny_run(tmp_path / "sweep")
-    # A process started in the background by a non-interactive shell ignores SIGINT, and so would the train it
-    # starts; the interrupt this test sends needs Python's default (KeyboardInterrupt), which exec passes on.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with ThreadPoolExecutor(1) as pool:
-            attempt = pool.submit(train_task, run.to_dict(), 1, 0.0)
-            deadline = time.monotonic() + 600
-            # In learn() after the checkpoint of step 125, while it trains: an interrupt inside torch.save (the
-            # evaluations' best model at 80 and 160) makes torch's zip writer fail, train exit 1, and test nothing.
-            while not _checkpoint_written(run, 125):
-                assert not attempt.done() and time.monotonic() < deadline, attempt.result()
-                time.sleep(0.05)
-            os.kill(read_json(run.folder / RUN_FILE)["pid"], signal.SIGINT)
-            with pytest.raises(RunFailed, match=r"train exited with code 0 at \d+ of 300 agent steps"):
-                attempt.result(timeout=120)
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    with ThreadPoolExecutor(1) as pool:
+        attempt = pool.submit(train_task, run.to_dict(), 1, 0.0)
+        deadline = time.monotonic() + 600
+        # In learn() after the checkpoint of step 125, while it trains: an interrupt inside torch.save (the
+        # evaluations' best model at 80 and 160) makes torch's zip writer fail, train exit 1, and test nothing.
+        while not _checkpoint_written(run, 125):
+            assert not attempt.done() and time.monotonic() < deadline, attempt.result()
+            time.sleep(0.05)
+        os.kill(read_json(run.folder / RUN_FILE)["pid"], signal.SIGINT)
+        with pytest.raises(RunFailed, match=r"train exited with code 0 at \d+ of 300 agent steps"):
+            attempt.result(timeout=120)
     assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps < 300
     assert not (run.folder / DONE_FILE).exists() and read_json(run.folder / RUN_FILE)["state"] == "queued"
 

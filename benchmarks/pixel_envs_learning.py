@@ -45,6 +45,7 @@ VSIMBA_AGENTS: dict[str, dict] = {
     "channel": {"policy_kwargs": {"input_normalization": "channel"}},
     "shift": {"policy_kwargs": {"input_normalization": "shift"}},
     "frame": {"policy_kwargs": {"input_normalization": "frame"}},
+    "shift-l2": {"policy_kwargs": {"input_normalization": "shift-l2"}},
     "auto": {},
     "frame-lr3e-4": {"policy_kwargs": {"input_normalization": "frame"}, "learning_rate": 3e-4},
 }

@@ -64,12 +64,31 @@ def make_layer_norm(dim: int, use_layer_norm: bool = True, affine: bool = True, 
     return nn.LayerNorm(dim, eps=eps, elementwise_affine=affine)
 
 
+class ChannelAffine(nn.Module):
+    """A learnable scale and bias per channel of an ``(N, C, H, W)`` map (initialised to 1 and 0): the affine of
+    :class:`ShiftL2Norm`, whose normalisation has none of its own, held where :class:`InputNorm` finds it.
+
+    :param num_channels: number of channels ``C``
+    :param affine: ``False`` keeps no parameters (the identity)
+    """
+
+    def __init__(self, num_channels: int, affine: bool = True):
+        super().__init__()
+        self.weight = nn.Parameter(th.ones(num_channels)) if affine else None
+        self.bias = nn.Parameter(th.zeros(num_channels)) if affine else None
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if self.weight is None or self.bias is None:
+            return x
+        return x * self.weight.view(1, -1, 1, 1) + self.bias.view(1, -1, 1, 1)
+
+
 class InputNorm(nn.Module):
     """A normalisation around ``self.norm`` whose scale and bias the encoder can fold into the stem convolution: it
     exposes them and the number of channels it outputs; each subclass's ``standardize(x, scale, offset)`` is the
     normalisation of ``x / scale - offset`` before them."""
 
-    norm: nn.LayerNorm | nn.GroupNorm
+    norm: nn.LayerNorm | nn.GroupNorm | ChannelAffine
     #: Channels of the output (the stem convolution's input).
     out_channels: int
 
@@ -162,6 +181,48 @@ class ShiftChannelLayerNorm(InputNorm):
         return self.norm(th.cat([hwc, hwc.new_full((*hwc.shape[:-1], 1), self.shift)], dim=-1)).permute(0, 3, 1, 2)
 
 
+class ShiftL2Norm(InputNorm):
+    """SimbaV2's shift-and-l2 on each pixel (``input_normalization="shift-l2"``): the constant ``shift`` is appended to
+    the pixel's scaled channels and the ``C + 1`` values are divided by their l2 norm, then a learnable scale and
+    bias per output channel (the affine every input normalisation of the encoder has). It is the state path's
+    :func:`shift_and_l2_normalize`, applied per pixel; the output has ``C + 1`` channels.
+
+    What it keeps: the direction of ``[x, c]`` changes with ``x``'s length as well as its direction, so a gray pixel's
+    value rises with its level (``[g, g, g, c] / sqrt(3 g^2 + c^2)``), a single channel keeps its value, and a
+    coloured pixel keeps hue and brightness. Unlike a LayerNorm it does not subtract the pixel's mean, so nothing of
+    the pixel is normalised away except its overall length.
+
+    :param num_channels: number of input channels ``C``
+    :param affine: learnable scale and bias of the ``C + 1`` outputs
+    :param shift: the appended constant (3.0, SimbaV2's), in the units of the scaled pixels (``x / 255 - 0.5``)
+    :param eps: floor of the norm (1e-8, as :func:`shift_and_l2_normalize`)
+    """
+
+    def __init__(self, num_channels: int, affine: bool = True, shift: float = SHIFT_CONSTANT, eps: float = 1e-8):
+        super().__init__()
+        self.shift, self.eps = shift, eps
+        self.norm = ChannelAffine(num_channels + 1, affine=affine)
+        self.out_channels = num_channels + 1
+
+    def standardize(self, x: th.Tensor, scale: float = 1.0, offset: float = 0.0) -> th.Tensor:
+        """The shift-and-l2 of ``x / scale - offset`` before the affine, computed as that of
+        ``[x - scale * offset, scale * shift]`` (l2 normalisation ignores a common positive factor).
+
+        :param x: an ``(N, C, H, W)`` map (``channels_last`` for a copy-free view)
+        :param scale: the divisor of the input (255 for uint8 pixels)
+        :param offset: subtracted after the division (0.5 for pixels)
+        :return: the ``(N, C + 1, H, W)`` map, ``channels_last``
+        """
+        hwc = x.permute(0, 2, 3, 1)
+        if offset:
+            hwc = hwc - scale * offset
+        constant = hwc.new_full((*hwc.shape[:-1], 1), scale * self.shift)
+        return F.normalize(th.cat([hwc, constant], dim=-1), dim=-1, eps=self.eps * scale).permute(0, 3, 1, 2)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.norm(self.standardize(x))
+
+
 class FrameLayerNorm(InputNorm):
     """LayerNorm over each sample's whole ``(C, H, W)`` input, with a learnable scale and bias per channel
     (``GroupNorm`` with one group; ``input_normalization="frame"``).
@@ -200,6 +261,7 @@ IMAGE_INPUT_NORMALIZATIONS: dict[str, type[InputNorm]] = {
     "channel": ChannelLayerNorm,
     "shift": ShiftChannelLayerNorm,
     "frame": FrameLayerNorm,
+    "shift-l2": ShiftL2Norm,
 }
 #: What ``input_normalization="auto"`` means where nothing tells the paper's envs apart (a policy or an encoder
 #: built on its own): the normalisation that keeps brightness. ``VSimbaSAC`` resolves ``"auto"`` to ``"channel"`` on

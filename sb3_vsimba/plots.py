@@ -15,11 +15,12 @@ rliable passes.
 """
 
 import csv
+import io
 import json
 import math
 import warnings
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ import matplotlib
 import numpy as np
 import yaml
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 from scipy.stats import trim_mean
@@ -387,6 +389,121 @@ def _cell(estimate: Estimate, metric: str) -> str:
         f"{_format(estimate.value[-1], metric)} "
         f"[{_format(estimate.low[-1], metric)}, {_format(estimate.high[-1], metric)}]"
     )
+
+
+def suite_curves_figure(
+    panels: Mapping[str, Mapping[str, Estimate]],
+    tasks: Mapping[str, int] | None = None,
+    ylabel: str = "score",
+    x_is_env_steps: bool = True,
+    title: str = "Mean over tasks and seeds, 95% stratified bootstrap CI",
+) -> Figure:
+    """Aggregate learning curves, one panel per suite: each curve's value and its confidence band.
+
+    ``sb3-vsimba report`` draws its suites' curves with it (Table 1's units, one curve per variant).
+
+    :param panels: panel title -> curve name -> its estimate (e.g. :func:`benchmark_estimate`); drawn in order, a
+        name in the same colour in every panel
+    :param tasks: panel title -> the suite's task count: the legend then reads ``"name (2/18 tasks)"``, the tasks
+        that entered each curve
+    :param ylabel: the y-axis label
+    :param x_is_env_steps: whether the x-axis counts env steps
+    :param title: the figure's title
+    :return: the figure (Agg canvas): one line and one band per curve, in the order given
+    """
+    names = list(dict.fromkeys(name for curves in panels.values() for name in curves))
+    colors = _colors(names)
+    figure = Figure(figsize=(max(4.6 * len(panels), 5.5), 3.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, max(len(panels), 1), squeeze=False)
+    for ax, (panel, curves) in zip(axes.flat, panels.items(), strict=False):
+        for name, estimate in curves.items():
+            label = name if tasks is None else f"{name} ({len(estimate.runs)}/{tasks[panel]} tasks)"
+            _draw(ax, estimate, colors[name], label)
+        _style(ax, panel, ylabel, x_is_env_steps)
+        ax.legend(fontsize="small", frameon=False)
+    figure.suptitle(title)
+    return figure
+
+
+@dataclass(frozen=True)
+class PaperBar:
+    """One row of :func:`paper_bars_figure`: a value with its interval beside the paper's value and spread.
+
+    :param label: the row's name
+    :param value: the measured value (``None``: not measured)
+    :param low: lower bound of its interval
+    :param high: upper bound
+    :param paper_value: the paper's value (``None``: the paper has none)
+    :param paper_spread: the paper's ± (drawn as an error bar)
+    """
+
+    label: str
+    value: float | None
+    low: float | None
+    high: float | None
+    paper_value: float | None
+    paper_spread: float | None
+
+
+#: The legend labels of :func:`paper_bars_figure`'s two bar series.
+MEASURED_LABEL, PAPER_LABEL = "this sweep [95% CI]", "paper ± its spread"
+
+
+def paper_bars_figure(panels: Mapping[str, Sequence[PaperBar]], title: str, xlabel: str = "score") -> Figure:
+    """Horizontal bars, one panel per column: each row's measured value and CI beside the paper's value.
+
+    ``sb3-vsimba report`` draws Table 1 with it. A row not measured has no measured bar and reads "not run".
+
+    :param panels: panel title -> its rows, top to bottom (every panel the same rows)
+    :param title: the figure's title
+    :param xlabel: the x-axis label
+    :return: the figure (Agg canvas); each panel's two ``BarContainer`` are labelled :data:`MEASURED_LABEL` and
+        :data:`PAPER_LABEL`, one bar per row (length 0 where the value is missing), the first row on top
+    """
+    rows = max((len(bars) for bars in panels.values()), default=0)
+    figure = Figure(figsize=(3.4 * max(len(panels), 1) + 2.4, 0.5 * rows + 1.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, max(len(panels), 1), squeeze=False, sharey=True)
+    measured_color, paper_color = _colors(["measured", "paper"]).values()
+    height = 0.38
+    for index, (ax, (panel, bars)) in enumerate(zip(axes.flat, panels.items(), strict=False)):
+        y = np.arange(len(bars), dtype=np.float64)
+        values = np.array([np.nan if bar.value is None else bar.value for bar in bars])
+        lows = np.array([np.nan if bar.low is None else bar.low for bar in bars])
+        highs = np.array([np.nan if bar.high is None else bar.high for bar in bars])
+        errors = np.nan_to_num(np.stack([values - lows, highs - values]))
+        values = np.nan_to_num(values)
+        ax.barh(y - height / 2, values, height, xerr=errors, color=measured_color, label=MEASURED_LABEL,
+                error_kw={"elinewidth": 1, "capsize": 2})  # fmt: skip
+        ax.barh(y + height / 2, [bar.paper_value or 0.0 for bar in bars], height,
+                xerr=[bar.paper_spread or 0.0 for bar in bars], color=paper_color, alpha=0.55, label=PAPER_LABEL,
+                error_kw={"elinewidth": 1, "capsize": 2})  # fmt: skip
+        for position, bar in zip(y, bars, strict=True):
+            if bar.value is None:
+                ax.text(0.01, position - height / 2, "not run", va="center", fontsize="x-small", color="0.35")
+        ax.set_title(panel)
+        ax.set_xlabel(xlabel)
+        ax.grid(axis="x", alpha=0.3)
+        ax.spines[["top", "right"]].set_visible(False)
+        if index == 0:
+            ax.set_yticks(y, [bar.label for bar in bars])
+            ax.invert_yaxis()  # the axes share y: once for all
+            figure.legend(loc="outside lower center", ncols=2, fontsize="small", frameon=False)
+    figure.suptitle(title)
+    return figure
+
+
+def figure_png(figure: Figure, dpi: int = 100) -> bytes:
+    """A figure as PNG bytes (Agg), e.g. to embed in a page as a ``data:`` URI.
+
+    :param figure: the figure
+    :param dpi: its resolution
+    :return: the PNG file's contents
+    """
+    buffer = io.BytesIO()
+    FigureCanvasAgg(figure).print_figure(buffer, format="png", dpi=dpi)
+    return buffer.getvalue()
 
 
 class BenchmarkReport:

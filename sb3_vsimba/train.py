@@ -55,6 +55,7 @@ from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
 from sb3_vsimba.envs.registration import NAMESPACE, unknown_name_error
 from sb3_vsimba.errors import InputNotFoundError, InvalidValueError
+from sb3_vsimba.hardware import record_hardware
 from sb3_vsimba.hyperparams_opt import convert_vsimba_sac_params, sample_vsimba_sac_params
 from sb3_vsimba.vec_env import VecReturnScaling
 from sb3_vsimba.vsimba_sac import VSimbaSAC
@@ -364,6 +365,7 @@ class VSimbaExperimentManager(ExperimentManager):
 
         :param model: the model to train
         """
+        record_hardware(self.save_path, model.device, model.num_timesteps)  # one segment per start of training
         if self._resume_state is None:
             super().learn(model)
             return

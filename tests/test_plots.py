@@ -1,23 +1,32 @@
 """sb3-vsimba plot on synthetic rl-zoo log folders with known scores, the bootstrap against a direct loop."""
 
 import csv
+import io
 from collections import OrderedDict
 
 import numpy as np
 import pytest
 import yaml
 from huggingface_sb3 import EnvironmentName
+from matplotlib.container import BarContainer
 from matplotlib.image import imread
 from rliable import metrics
 
 from sb3_vsimba.cli import main
 from sb3_vsimba.plots import (
+    MEASURED_LABEL,
+    PAPER_LABEL,
+    Estimate,
+    PaperBar,
     aggregate_iqm,
     aggregate_mean,
     benchmark_estimate,
+    figure_png,
     load_runs,
+    paper_bars_figure,
     plot_log_dir,
     stratified_bootstrap,
+    suite_curves_figure,
     task_estimate,
 )
 
@@ -165,3 +174,63 @@ def test_plot_errors(tmp_path):
         plot_log_dir(tmp_path / "missing", tmp_path / "out")
     with pytest.raises(FileNotFoundError, match=r"No evaluations\.npz"):
         plot_log_dir(tmp_path, tmp_path / "out", progress=False)
+
+
+def estimate(offset: float, points: int = 4) -> Estimate:
+    steps = np.arange(1, points + 1) * 250_000.0
+    value = offset + 0.1 * np.arange(points)
+    return Estimate(steps, value, value - 0.05, value + 0.02, (3, 2))
+
+
+def test_suite_curves_figure_draws_each_estimate():
+    panels = {
+        "DMC (18)": {"V-Simba": estimate(0.3), "DrQ-v2": estimate(0.1)},
+        "Adroit (3)": {"V-Simba": estimate(0.5, 3)},
+    }
+    figure = suite_curves_figure(panels, tasks={"DMC (18)": 18, "Adroit (3)": 3}, ylabel="score")
+    colours = {}
+    for ax, (title, curves) in zip(figure.axes, panels.items(), strict=True):
+        assert ax.get_title() == title and len(ax.lines) == len(ax.collections) == len(curves)
+        for line, band, (name, curve) in zip(ax.lines, ax.collections, curves.items(), strict=True):
+            assert line.get_label() == f"{name} (2/{18 if title.startswith('DMC') else 3} tasks)"
+            np.testing.assert_array_equal(line.get_xydata(), np.column_stack([curve.steps, curve.value]))
+            corners = {tuple(vertex) for vertex in band.get_paths()[0].vertices}
+            assert (
+                set(zip(curve.steps, curve.low, strict=True)) | set(zip(curve.steps, curve.high, strict=True))
+                <= corners
+            )
+            assert colours.setdefault(name, line.get_color()) == line.get_color()  # one colour per name
+    assert colours["V-Simba"] != colours["DrQ-v2"]
+    legend = [text.get_text() for text in figure.axes[0].get_legend().get_texts()]
+    assert legend == ["V-Simba (2/18 tasks)", "DrQ-v2 (2/18 tasks)"]
+    plain = suite_curves_figure({"DMC": {"V-Simba": estimate(0.3)}})
+    assert plain.axes[0].lines[0].get_label() == "V-Simba"
+
+
+def test_paper_bars_figure_draws_values_intervals_and_the_papers():
+    bars = [PaperBar("V-Simba", 0.5, 0.4, 0.55, 0.467, 0.075), PaperBar("(a) no LN", None, None, None, 0.442, 0.095),
+            PaperBar("DrQ-v2", 0.3, 0.25, 0.4, None, None)]  # fmt: skip
+    figure = paper_bars_figure({"DMC (18)": bars, "All (29)": bars}, title="Table 1")
+    assert figure.axes[0].yaxis_inverted() and len(figure.axes) == 2
+    assert [label.get_text() for label in figure.axes[0].get_yticklabels()] == ["V-Simba", "(a) no LN", "DrQ-v2"]
+    for ax in figure.axes:
+        ours, theirs = [container for container in ax.containers if isinstance(container, BarContainer)]
+        assert (ours.get_label(), theirs.get_label()) == (MEASURED_LABEL, PAPER_LABEL)
+        np.testing.assert_array_equal([patch.get_width() for patch in ours.patches], [0.5, 0.0, 0.3])
+        np.testing.assert_array_equal([patch.get_width() for patch in theirs.patches], [0.467, 0.442, 0.0])
+        (intervals,), (spreads,) = ours.errorbar.lines[2], theirs.errorbar.lines[2]
+        np.testing.assert_allclose([segment[:, 0] for segment in intervals.get_segments()],
+                                   [[0.4, 0.55], [0.0, 0.0], [0.25, 0.4]], atol=1e-12)  # fmt: skip
+        np.testing.assert_allclose([segment[:, 0] for segment in spreads.get_segments()],
+                                   [[0.392, 0.542], [0.347, 0.537], [0.0, 0.0]], atol=1e-12)  # fmt: skip
+        # Each pair of bars shares its row: the measured bar above the paper's.
+        rows = [patch.get_y() + patch.get_height() for patch in ours.patches]
+        np.testing.assert_allclose(rows, [patch.get_y() for patch in theirs.patches], atol=1e-12)
+        assert [text.get_text() for text in ax.texts] == ["not run"]
+
+
+def test_figure_png_is_a_png_of_the_figure():
+    png = figure_png(suite_curves_figure({"DMC": {"V-Simba": estimate(0.3)}}), dpi=50)
+    assert png.startswith(b"\x89PNG\r\n\x1a\n")
+    image = imread(io.BytesIO(png), format="png")
+    assert image.shape[:2] == (round(3.6 * 50), round(5.5 * 50)) and image[..., :3].std() > 0.05

@@ -1,8 +1,12 @@
-"""`sb3-vsimba report` on a fake sweep folder (the real layout, evaluations with known values): every number of
-report.md against a brute-force computation here, the exact bootstrap distribution included; the paper's numbers
-against Table 1 as printed."""
+"""`sb3-vsimba report` on a fake sweep folder (the real layout, evaluations with known values, hardware records of
+two machines): every number of report.md against a brute-force computation here, the exact bootstrap distribution
+included; the figures embedded in report.html and the numbers they plot; the paper's numbers against Table 1 as
+printed."""
 
+import base64
+import io
 import itertools
+import json
 import re
 from collections import Counter, OrderedDict
 from pathlib import Path
@@ -11,10 +15,22 @@ import numpy as np
 import pytest
 import yaml
 from huggingface_sb3 import EnvironmentName
+from matplotlib.container import BarContainer
+from matplotlib.image import imread
 
 from sb3_vsimba.cli import main
 from sb3_vsimba.envs import PAPER_TASKS
-from sb3_vsimba.report import PAPER_RESULTS_FILE, effect_class, load_paper_results, report_sweep
+from sb3_vsimba.hardware import HARDWARE_FILE
+from sb3_vsimba.plots import MEASURED_LABEL, PAPER_LABEL, load_runs
+from sb3_vsimba.report import (
+    CURVES_FIGURE,
+    PAPER_RESULTS_FILE,
+    TABLE1_FIGURE,
+    Report,
+    effect_class,
+    load_paper_results,
+    report_sweep,
+)
 from sb3_vsimba.sweep import VARIANTS, plan_runs
 from sb3_vsimba.sweep.state import DONE_FILE, LOG_FILE, RUN_FILE, SWEEP_FILE, write_json
 
@@ -75,6 +91,30 @@ ACTION_REPEAT = 2
 EPISODE = 500  # agent steps per DMC episode at action repeat 2
 
 
+def machine(gpu: str, host: str, num_timesteps: int = 0) -> dict:
+    """A hardware segment as ``sb3_vsimba.hardware.record_hardware`` writes it, of a machine we do not have."""
+    return {
+        "num_timesteps": num_timesteps, "device": "cuda:0", "device_name": gpu,
+        "gpu": {"name": gpu, "memory_bytes": 80 * 1024**3, "capability": "8.0", "multiprocessors": 108,
+                "visible_gpus": 4},
+        "cpu": {"model": "AMD EPYC 7763 64-Core Processor", "logical_cpus": 256, "usable_cpus": 16,
+                "torch_threads": 16},
+        "memory_bytes": 1024 * 1024**3, "cuda": "12.4", "cudnn": 90100, "hip": None,
+        "versions": {"python": "3.11.9", "sb3-vsimba": "0.1.0", "torch": "2.5.1", "stable-baselines3": "2.4.0"},
+        "os": "Linux-5.15", "host": host, "recorded_at": "2026-01-01T00:00:00Z",
+    }  # fmt: skip
+
+
+A100, H100 = "NVIDIA A100-SXM4-80GB", "NVIDIA H100 80GB HBM3"
+#: The runs' hardware: V-Simba's and DrQ-v2's on one A100 machine; (a)'s too, but one run resumed on an H100;
+#: (f)'s runs recorded none (the report falls back to train.log's device and the host).
+MOVED = ("no-ln", CHEETAH, 0)
+#: The compute table's cells of those machines, written out.
+A100_DEVICE, H100_DEVICE = f"cuda:0 {A100} (80.0 GiB)", f"cuda:0 {H100} (80.0 GiB)"
+MACHINE_LINES = ["AMD EPYC 7763 64-Core Processor: 16 of 256 CPUs, 16 torch threads", "RAM 1024.0 GiB",
+                 "torch 2.5.1, CUDA 12.4, cuDNN 9.1.0"]  # fmt: skip
+
+
 def score_curve(final: float, steps: np.ndarray) -> np.ndarray:
     return final * steps / steps[-1]
 
@@ -126,6 +166,11 @@ def write_run(run, final: list[float], steps: np.ndarray, seed_index: int) -> No
     write_json(run.folder / RUN_FILE, {"variant": run.variant, "env_id": run.env_id, "seed": run.seed,
                                        "state": "done", "host": "node1", "attempts": 1})  # fmt: skip
     write_json(run.folder / DONE_FILE, {"finished_at": 2.0, "attempts": 1, "host": "node1"})
+    if run.variant != "mse-critic":
+        segments = [machine(A100, "node1")]
+        if (run.variant, run.env_id, run.seed) == MOVED:
+            segments.append(machine(H100, "node2", num_timesteps=int(timesteps[-1] // 2)))
+        (run_dir / HARDWARE_FILE).write_text(json.dumps({"segments": segments}))
 
 
 @pytest.fixture(scope="module")
@@ -154,8 +199,14 @@ def sweep_dir(tmp_path_factory) -> Path:
 def report_md(sweep_dir, tmp_path_factory) -> str:
     out = tmp_path_factory.mktemp("report")
     main(["report", str(sweep_dir), "--out", str(out), "--reps", "20000", "--seed", "3"])
-    assert {path.name for path in out.iterdir()} == {"report.md", "report.html"}
+    assert {path.name for path in out.iterdir()} == {"report.md", "report.html", TABLE1_FIGURE, CURVES_FIGURE}
     return (out / "report.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def report(sweep_dir) -> Report:
+    """The report of report_md, built directly."""
+    return Report(load_runs(sweep_dir, progress=False), load_paper_results(), reps=20000, seed=3)
 
 
 # Brute force: the report's definitions written out directly.
@@ -229,17 +280,21 @@ def relative(variant: str, column: str) -> tuple[float, int]:
     return (np.mean(ours) - np.mean(base)) / np.mean(base), len(shared)
 
 
-def table_rows(markdown: str, section: str) -> dict[str, list[str]]:
-    """The rows of the first table after ``section``: first cell -> the other cells."""
+def table_lines(markdown: str, section: str) -> list[list[str]]:
+    """The rows of the first table after ``section``, each a list of its cells."""
     text = markdown[markdown.index(section) :]
-    rows = {}
+    rows = []
     for line in text.splitlines():
         if line.startswith("| ") and not line.startswith("|---"):
-            cells = [cell.strip() for cell in re.split(r"(?<!\\)\|", line)[1:-1]]
-            rows[cells[0]] = cells[1:]
+            rows.append([cell.strip() for cell in re.split(r"(?<!\\)\|", line)[1:-1]])
         elif rows and not line.startswith("|"):
             break
     return rows
+
+
+def table_rows(markdown: str, section: str) -> dict[str, list[str]]:
+    """The rows of the first table after ``section``: first cell -> the other cells (the last row of a name)."""
+    return {cells[0]: cells[1:] for cells in table_lines(markdown, section)}
 
 
 def parse_interval(cell: str) -> tuple[float, float, float]:
@@ -400,24 +455,42 @@ def test_per_task_scores_and_flags(report_md):
 
 
 def test_compute_from_the_runs_logs(report_md):
-    rows = table_rows(report_md, "## Compute")
-    assert rows.pop("Variant")[:6] == ["Device", "Runs", "Env steps/s", "Updates/s", "Hours per 1M env steps",
-                                       "Setting"]  # fmt: skip
+    lines = table_lines(report_md, "## Compute")
+    assert lines.pop(0) == ["Variant", "Device", "Hardware", "Runs", "Env steps/s", "Updates/s",
+                            "Hours per 1M env steps", "Setting", "Paper"]  # fmt: skip
+    rows = {(cells[0], cells[1]): cells[2:] for cells in lines}
     count = Counter()
     for (variant, _), (final, _) in FINALS.items():
         count[variant] += len(final)
-    for variant, name in (("vsimba", "V-Simba"), ("mse-critic", "(f) No Categorical Critic"),
-                          ("drqv2", "DrQ-v2 networks")):  # fmt: skip
-        cells = rows[name]
+    count["no-ln"] -= 1  # its resumed run is a row of its own
+    recorded = "<br>".join([*MACHINE_LINES, "host node1"])
+    moved = "<br>".join([*MACHINE_LINES, "then:", *MACHINE_LINES, "hosts node1, node2"])
+    for variant, name, device, hardware in (
+        ("vsimba", "V-Simba", A100_DEVICE, recorded),
+        ("no-ln", "(a) No Normalization Layers", A100_DEVICE, recorded),
+        ("mse-critic", "(f) No Categorical Critic", "cuda on node1", "not recorded"),  # no hardware.json
+        ("drqv2", "DrQ-v2 networks", A100_DEVICE, recorded),
+    ):
+        cells = rows[(name, device)]
         env_rate, updates_per_env_step = SPEED[variant]
-        assert cells[:2] == ["cuda on node1", str(count[variant])]
+        assert cells[:2] == [hardware, str(count[variant])], variant
         assert float(cells[2]) == pytest.approx(env_rate, rel=1e-3)
         assert float(cells[3]) == pytest.approx(env_rate * updates_per_env_step, rel=1e-3)
         assert float(cells[4]) == pytest.approx(1e6 / env_rate / 3600, rel=1e-3)
         assert cells[5] == "batch 256, 84x84, action repeat 2"
-    assert rows["V-Simba"][6] == "4.8 h on NVIDIA RTX 3090" and rows["DrQ-v2 networks"][6].startswith("5.4 h on")
-    assert rows["(e) No Weight Decay"][:2] == ["not run", "0"]
-    assert f"V-Simba / DrQ-v2 hours per 1M env steps = {48.0 / 60.0:.3f} (over 1 task both ran there)" in report_md
+    # The run resumed on another machine: both machines, in order, and its own speed.
+    cells = rows[("(a) No Normalization Layers", f"{A100_DEVICE}<br>then {H100_DEVICE}")]
+    assert cells[:2] == [moved, "1"] and float(cells[2]) == pytest.approx(SPEED["no-ln"][0], rel=1e-3)
+    assert len(lines) == 6  # the four groups above, the moved run, and (e) not run
+    assert rows[("V-Simba", A100_DEVICE)][6] == "4.8 h on NVIDIA RTX 3090"
+    assert rows[("DrQ-v2 networks", A100_DEVICE)][6].startswith("5.4 h on")
+    assert rows[("(e) No Weight Decay", "not run")][:2] == ["not run", "0"]
+    assert (
+        f"This sweep on {A100_DEVICE} ({'; '.join(MACHINE_LINES)}): V-Simba / DrQ-v2 hours per 1M env steps = "
+        f"{48.0 / 60.0:.3f} (over 1 task both ran there)."
+    ) in report_md
+    assert "This sweep on cuda on node1" not in report_md  # no V-Simba run without hardware.json
+    assert "pools runs resumed on another machine" in report_md
     assert "4.8 h / 5.4 h = 0.889" in report_md
 
 
@@ -434,6 +507,96 @@ def test_report_is_reproducible_and_the_html_matches(sweep_dir, tmp_path, report
     assert 'class="positive"' in page and 'class="damaging"' in page and "not run" in page
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def test_html_embeds_the_figures_that_report_md_links(sweep_dir, tmp_path):
+    written = report_sweep(sweep_dir, tmp_path, reps=200)
+    markdown, page = written[0].read_text(), written[1].read_text()
+    assert [path.name for path in written[2:]] == [TABLE1_FIGURE, CURVES_FIGURE]
+    embedded = re.findall(r'<img alt="[^"]+" src="data:image/png;base64,([A-Za-z0-9+/=]+)">', page)
+    assert len(embedded) == page.count("<img") == 2
+    assert not re.search(r'(?:src|href)="(?!data:)', page)  # one self-contained file
+    sections = [markdown.index(title) for title in ("## Table 1", "## Learning curves", "## Per task")]
+    for data, path, (start, end) in zip(embedded, written[2:], itertools.pairwise(sections), strict=True):
+        png = base64.b64decode(data, validate=True)
+        assert png.startswith(PNG_SIGNATURE) and png == path.read_bytes()
+        image = imread(io.BytesIO(png), format="png")
+        assert image.shape[0] > 300 and image.shape[1] > 1000 and image[..., :3].std() > 0.05  # drawn, not blank
+        assert start < markdown.index(f"]({path.name})") < end  # linked in its section
+
+
+def test_curves_figure_plots_each_suites_mean_over_tasks(report):
+    """The curves against the brute force (the mean over tasks of the seeds' mean at each evaluation point, the band
+    at the last point against the exact bootstrap distribution); the figure draws exactly those arrays."""
+    curves = report.suite_curves()
+    assert list(curves) == ["DMC (18)", "Adroit (3)", "Meta-World (8)"]
+    assert list(curves["DMC (18)"]) == ["vsimba", "no-ln", "mse-critic", "drqv2"]
+    for (title, panel), column in zip(curves.items(), COLUMNS, strict=False):
+        assert title.lower().replace("-", "").startswith(column)
+        assert list(panel) == [v for v in ("vsimba", "no-ln", "mse-critic", "drqv2") if measured(v, column)]
+        for variant, estimate in panel.items():
+            tasks = measured(variant, column)
+            schedules = [FINALS[(variant, env_id)][1] for env_id in tasks]
+            grid = np.unique(np.concatenate(schedules))
+            grid = grid[(grid >= max(s[0] for s in schedules)) & (grid <= min(s[-1] for s in schedules))]
+            np.testing.assert_array_equal(estimate.steps, grid)
+            brute = [np.mean([seed_values(variant, env_id, step).mean() for env_id in tasks]) for step in grid]
+            np.testing.assert_allclose(estimate.value, brute, rtol=0, atol=1e-12)
+            assert estimate.runs == tuple(len(FINALS[(variant, env_id)][0]) for env_id in tasks)
+            q = exact_bootstrap_quantiles([seed_values(variant, env_id, grid[-1]) for env_id in tasks],
+                                          [0.02, 0.03, 0.97, 0.98])  # fmt: skip
+            assert q[0] - 1e-9 <= estimate.low[-1] <= q[1] + 1e-9 and q[2] - 1e-9 <= estimate.high[-1] <= q[3] + 1e-9
+    dmc = load_paper_results().columns["dmc"]
+    assert curves["DMC (18)"]["vsimba"].value[-1] == pytest.approx(report.column_aggregate("vsimba", dmc).value)
+
+    figure = report.curves_figure()
+    colours = {}
+    for ax, (title, panel) in zip(figure.axes, curves.items(), strict=True):
+        assert ax.get_title() == title and len(ax.lines) == len(ax.collections) == len(panel)
+        total = int(re.search(r"\((\d+)\)", title).group(1))
+        for line, band, (variant, estimate) in zip(ax.lines, ax.collections, panel.items(), strict=True):
+            assert line.get_label() == f"{report.label(variant)} ({len(estimate.runs)}/{total} tasks)"
+            np.testing.assert_array_equal(line.get_xdata(), estimate.steps)
+            np.testing.assert_array_equal(line.get_ydata(), estimate.value)
+            corners = {tuple(vertex) for vertex in band.get_paths()[0].vertices}
+            assert set(zip(estimate.steps, estimate.high, strict=True)) <= corners
+            assert set(zip(estimate.steps, estimate.low, strict=True)) <= corners
+            assert colours.setdefault(variant, line.get_color()) == line.get_color()  # one colour per variant
+    assert len(set(colours.values())) == len(colours)
+
+
+def test_table1_figure_plots_the_tables_cells(report, report_md):
+    """Each bar is the cell of report.md's Table 1 (value, CI) beside the paper's value and spread as printed."""
+    rows = table_rows(report_md, "## Table 1")
+    paper = load_paper_results()
+    bars = report.table1_bars()
+    figure = report.table1_figure()
+    assert list(bars) == [column.title for column in paper.columns.values()]
+    assert [label.get_text() for label in figure.axes[0].get_yticklabels()] == [row.label for row in paper.rows]
+    assert figure.axes[0].yaxis_inverted()  # V-Simba on top, as in the table
+    for ax, column, (title, panel) in zip(figure.axes, COLUMNS, bars.items(), strict=True):
+        assert ax.get_title() == title
+        ours, theirs = [container for container in ax.containers if isinstance(container, BarContainer)]
+        assert (ours.get_label(), theirs.get_label()) == (MEASURED_LABEL, PAPER_LABEL)
+        (our_errors,), (their_errors,) = ours.errorbar.lines[2], theirs.errorbar.lines[2]
+        for index, (bar, row) in enumerate(zip(panel, paper.rows, strict=True)):
+            cell = rows[f"{row.label}<br>`{row.variant}`"][COLUMNS.index(column)].split("<br>")[0]
+            segment = our_errors.get_segments()[index][:, 0]
+            if cell == "**not run**":
+                assert bar.value is None and ours.patches[index].get_width() == 0 and segment[0] == segment[1]
+            else:
+                value, low, high = parse_interval(cell)
+                assert (round(bar.value, 3), round(bar.low, 3), round(bar.high, 3)) == (value, low, high)
+                assert ours.patches[index].get_width() == bar.value
+                np.testing.assert_allclose(segment, [bar.low, bar.high], rtol=0, atol=1e-12)
+            paper_value, spread, _ = TABLE_1[row.variant][COLUMNS.index(column)]
+            assert (bar.paper_value, bar.paper_spread, theirs.patches[index].get_width()) == (paper_value, spread,
+                                                                                              paper_value)  # fmt: skip
+            np.testing.assert_allclose(their_errors.get_segments()[index][:, 0], [paper_value - spread,
+                                       paper_value + spread], atol=1e-12)  # fmt: skip
+
+
 def test_single_benchmark_and_errors(tmp_path, sweep_dir):
     # A single benchmark, a plain `train -f` folder (no sweep.json): its vsimba_sac runs are the V-Simba row.
     runs = plan_runs(tmp_path / "one", [DOOR], ["0-2"], ["vsimba"])
@@ -441,14 +604,15 @@ def test_single_benchmark_and_errors(tmp_path, sweep_dir):
         write_run(run, FINALS[("vsimba", DOOR)][0], FULL, run.seed)
         (run.folder / LOG_FILE).unlink()
         (run.folder / RUN_FILE).unlink()
-    (markdown, _) = report_sweep(tmp_path / "one", tmp_path / "out", reps=200)
+        (run.run_dir / HARDWARE_FILE).unlink()
+    markdown = report_sweep(tmp_path / "one", tmp_path / "out", reps=200)[0]
     text = markdown.read_text()
     assert "Sweep status" not in text
     row = table_rows(text, "## Table 1")["V-Simba<br>`vsimba`"]
     assert row[0].startswith("**not run**") and row[2].startswith("**not run**")
     assert row[1].startswith(f"**{seed_values('vsimba', DOOR).mean():.3f} [") and "_1/3 tasks_" in row[1]
-    assert table_rows(text, "## Compute")["V-Simba"][:2] == ["unknown on unknown", "3"]
-    assert "This sweep: V-Simba / DrQ-v2 not run (needs runs of both `vsimba` and `drqv2` on one device)." in text
+    assert table_rows(text, "## Compute")["V-Simba"][:3] == ["unknown on unknown", "not recorded", "3"]
+    assert "This sweep: V-Simba / DrQ-v2 not run (needs runs of both `vsimba` and `drqv2` on one machine)." in text
     with pytest.raises(FileNotFoundError, match="is not a folder"):
         report_sweep(tmp_path / "missing")
     with pytest.raises(ValueError, match="--reps must be at least 1"):
@@ -458,9 +622,11 @@ def test_single_benchmark_and_errors(tmp_path, sweep_dir):
 def test_sweep_before_any_evaluation_reads_not_run(tmp_path):
     runs = plan_runs(tmp_path / "empty", [CHEETAH], ["0"], ["vsimba"])
     write_json(tmp_path / "empty" / SWEEP_FILE, {"argv": None, "runs": [run.to_dict() for run in runs]})
-    (markdown, _) = report_sweep(tmp_path / "empty", reps=10)
-    text = markdown.read_text()
+    written = report_sweep(tmp_path / "empty", reps=10)
+    assert [path.name for path in written] == ["report.md", "report.html", TABLE1_FIGURE]  # no curves to draw
+    text = written[0].read_text()
     assert "1 runs: 1 queued" in text and "No task has an evaluation yet" in text
+    assert "No Table 1 task has an evaluation yet: not run." in text and CURVES_FIGURE not in text
     assert table_rows(text, "## Table 1")["V-Simba<br>`vsimba`"][0] == "**not run**<br>paper 0.467 ± 0.075"
 
 
@@ -484,9 +650,9 @@ def test_speed_of_a_resumed_run_adds_its_attempts(tmp_path):
               for k in range(4, 201, 4)]  # fmt: skip
     with (run.folder / LOG_FILE).open("a") as log:
         log.write("\n=== attempt 2 on node1\nUsing cuda device\n" + "\n".join(tables))
-    (markdown, _) = report_sweep(tmp_path / "resumed", tmp_path / "out", reps=10)
+    markdown = report_sweep(tmp_path / "resumed", tmp_path / "out", reps=10)[0]
     seconds = 1000 * EPISODE * ACTION_REPEAT / 60.0 + 196 * episode_seconds
     agent_steps = 500_000 + 198 * EPISODE
     cells = table_rows(markdown.read_text(), "## Compute")["V-Simba"]
-    assert float(cells[2]) == pytest.approx(agent_steps * ACTION_REPEAT / seconds, rel=1e-3)
-    assert float(cells[3]) == pytest.approx(agent_steps / seconds, rel=1e-3)  # one update per agent step
+    assert float(cells[3]) == pytest.approx(agent_steps * ACTION_REPEAT / seconds, rel=1e-3)
+    assert float(cells[4]) == pytest.approx(agent_steps / seconds, rel=1e-3)  # one update per agent step

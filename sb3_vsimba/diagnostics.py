@@ -240,8 +240,9 @@ def feature_spread(features: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     cannot tell the observations apart, e.g. gray frames behind a per-pixel channel LayerNorm); LayerNormed features
     of unrelated frames give about 0.1 to 1. Scale-free, so one threshold fits any encoder width.
 
-    A tensor, not a float (unlike the paper's metrics above): ``VSimbaSAC.train`` logs it as
-    ``train/feature_spread`` with its other scalars, at one host synchronisation per ``train()`` call.
+    Not a test of blindness: static content that varies across the batch, or other inputs concatenated to the
+    features, give spread to an encoder that cannot see what moves. :func:`blind_pair_fraction` is that test. A
+    tensor, not a float (unlike the paper's metrics above), to log without a host synchronisation.
 
     :param features: ``(B, D)`` features (extra trailing dims are flattened)
     :param eps: floor of the root mean square
@@ -249,6 +250,59 @@ def feature_spread(features: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """
     flat = features.detach().flatten(1).float()
     return flat.std(dim=0, correction=0).mean() / flat.square().mean().sqrt().clamp_min(eps)
+
+
+#: Frames count as different when their root-mean-square pixel difference (pixels scaled to [0, 1]) exceeds this:
+#: one gray level.
+FRAME_DIFFERENCE = 1 / 255
+#: Features count as the same when their root-mean-square difference, relative to the features' root mean square,
+#: is below this times the frames' difference. Encoders that see the difference stay orders of magnitude above it,
+#: blind ones give 0 up to float rounding (measured: docs/guide/diagnostics.md).
+FEATURE_DIFFERENCE = 1e-3
+
+
+def blind_pair_fraction(
+    frames: torch.Tensor,
+    features: torch.Tensor,
+    frame_difference: float = FRAME_DIFFERENCE,
+    feature_difference: float = FEATURE_DIFFERENCE,
+    eps: float = 1e-12,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whether frames that differ give features that differ: among the pairs of a probe batch whose frames differ
+    (root-mean-square difference ``d`` above ``frame_difference``, pixels scaled to [0, 1]), the share whose
+    features do not (root-mean-square difference relative to the features' root mean square below
+    ``feature_difference * d``). 0 for an encoder that tells every such pair apart; 1 for one that gives them all the
+    same features (a per-pixel channel LayerNorm on gray or single-channel frames). The ratio of the two distances
+    is scale-free, so one threshold fits any encoder, and it measures the encoder's response to what differs, not
+    the batch's spread (which static content shifted by augmentation, or other inputs concatenated to the
+    features, would supply). Pairs, not a sample: ``B (B - 1) / 2`` distances of a probe of ``B``.
+
+    Tensors, not floats: ``VSimbaSAC`` reads every encoder's figures with one host synchronisation per check.
+
+    :param frames: ``(B, ...)`` the probe observations (uint8 pixels, or floats scaled to [0, 1])
+    :param features: ``(B, D)`` their features (extra trailing dims are flattened)
+    :param frame_difference: frames closer than this count as the same
+    :param feature_difference: features closer than this times the frames' difference count as the same
+    :param eps: floor of the features' root mean square
+    :return: the share of differing pairs with the same features (NaN without such pairs), and how many pairs
+        differ, as 0-d tensors
+    """
+    if frames.shape[0] != features.shape[0] or frames.shape[0] < 2:
+        raise ValueError(
+            f"frames and features need the same batch of at least 2, got {tuple(frames.shape)} and "
+            f"{tuple(features.shape)}"
+        )
+    x = frames.detach().flatten(1).double()
+    x = x / 255.0 if frames.dtype == torch.uint8 else x
+    f = features.detach().flatten(1).double()
+    rows, cols = torch.triu_indices(x.shape[0], x.shape[0], 1, device=x.device)
+    frame_distance = torch.cdist(x, x)[rows, cols] / math.sqrt(x.shape[1])
+    rms = f.square().mean().sqrt().clamp_min(eps)
+    feature_distance = torch.cdist(f, f)[rows, cols] / (math.sqrt(f.shape[1]) * rms)
+    differ = frame_distance > frame_difference
+    blind = differ & (feature_distance < feature_difference * frame_distance)
+    count = differ.sum()
+    return blind.sum() / count, count  # 0 / 0 is NaN: nothing to judge
 
 
 def _weighted_norm_mean(norms: Sequence[float], dims: Sequence[int], p: float) -> float:

@@ -33,6 +33,7 @@ from sb3_vsimba.torch_layers import (
     SimbaStateExtractor,
     VSimbaCombinedExtractor,
     VSimbaEncoder,
+    image_encoders,
     make_layer_norm,
     orthogonal_init,
     shift_and_l2_normalize,
@@ -525,10 +526,11 @@ class VSimbaPolicy(BasePolicy):
     :param use_layer_norm: keep all LayerNorms (Table 1 (a))
     :param input_normalization: the image input normalisation
         (:func:`~sb3_vsimba.torch_layers.image_input_normalization`: ``"auto"``, ``"channel"``, ``"shift"``,
-        ``"frame"``, ``True`` = ``"channel"``); ``False`` removes the image-input and action-input LayerNorms and the
-        state normalisation (Table 1 (b)). ``"auto"`` keeps brightness (``"frame"``) unless ``VSimbaSAC`` resolved it
-        for the paper's envs (``"channel"``); policies without an image encoder take only ``"auto"``, ``True`` and
-        ``False``
+        ``"frame"``, ``"shift-l2"``, ``True`` = ``"channel"``; for ``MultiInputPolicy`` also a dict of one per image
+        key); ``False`` removes the image-input and action-input LayerNorms and the state normalisation (Table 1 (b)).
+        ``"auto"`` keeps brightness (``"frame"``) unless ``VSimbaSAC`` resolved it for the paper's envs with colour
+        frames (``"channel"``; ``sb3_vsimba.guards``); policies without an image encoder take only ``"auto"``,
+        ``True`` and ``False``
     :param layer_norm_affine: learnable LayerNorm scale and bias (Table 1 (c))
     :param use_residual: keep all skip connections (Table 1 (d))
     :param features_extractor_class: the shared extractor (``VSimbaEncoder`` for ``CnnPolicy``)
@@ -573,7 +575,7 @@ class VSimbaPolicy(BasePolicy):
         v_min: float = -5.0,
         v_max: float = 5.0,
         use_layer_norm: bool = True,
-        input_normalization: bool | str = "auto",
+        input_normalization: bool | str | dict[str, bool | str] = "auto",
         layer_norm_affine: bool = True,
         use_residual: bool = True,
         features_extractor_class: type[BaseFeaturesExtractor] = VSimbaEncoder,
@@ -758,6 +760,24 @@ class VSimbaPolicy(BasePolicy):
         if self.share_features_extractor:
             return critic_features
         return self.actor.extract_features(observations, self.actor.features_extractor)
+
+    def switch_input_normalization(self, value: str | dict[str, str]) -> None:
+        """Make the image encoders' input normalisation ``value`` in place, the critic's encoder and the actor's own
+        (``share_features_extractor=False``), keeping the learned parameters
+        (:meth:`~sb3_vsimba.torch_layers.VSimbaEncoder.switch_input_normalization`: between ``"channel"`` and
+        ``"frame"``). ``VSimbaSAC``'s ``"auto"`` uses it when the frames show that its choice would be blind.
+
+        :param value: one normalisation for every image key, or a dict of one per image key
+        """
+        for extractor in {id(e): e for e in (self.critic.features_extractor, self.actor.features_extractor)}.values():
+            encoders = image_encoders(extractor)
+            modes = value if isinstance(value, dict) else dict.fromkeys(encoders, value)
+            for key, encoder in encoders.items():
+                if encoder.input_normalization != modes[key]:
+                    encoder.switch_input_normalization(modes[key])
+        self.ablations["input_normalization"] = value
+        if "input_normalization" in self.features_extractor_kwargs:
+            self.features_extractor_kwargs["input_normalization"] = value
 
     def reset_noise(self, batch_size: int = 1) -> None:
         """Sample new gSDE exploration matrices (SB3's ``SACPolicy.reset_noise``).

@@ -138,9 +138,10 @@ class ChannelLayerNorm(InputNorm):
 
 
 class ShiftChannelLayerNorm(InputNorm):
-    """The paper's shift-and-LayerNorm on images (paper, section 4.1, footnote; SimbaV2's "shift"): the constant
-    ``shift`` is appended to each pixel's channels, then a LayerNorm over the ``C + 1`` values; the output has
-    ``C + 1`` channels (``input_normalization="shift"``).
+    """The paper footnote's "shift-and-LN" read literally on images (paper, section 4.1, footnote): the constant
+    ``shift`` (SimbaV2's) is appended to each pixel's channels, then a LayerNorm over the ``C + 1`` values; the output
+    has ``C + 1`` channels (``input_normalization="shift"``). SimbaV2 itself divides by the l2 norm instead
+    (:class:`ShiftL2Norm`, ``"shift-l2"``), which keeps brightness where this does not.
 
     What it keeps: a LayerNorm of ``[x, c]`` depends only on the direction of ``x - c`` (the pixel's channels minus
     the shift), not on its length. A coloured pixel's brightness moves that direction, so hue, saturation and their
@@ -265,16 +266,19 @@ IMAGE_INPUT_NORMALIZATIONS: dict[str, type[InputNorm]] = {
 }
 #: What ``input_normalization="auto"`` means where nothing tells the paper's envs apart (a policy or an encoder
 #: built on its own): the normalisation that keeps brightness. ``VSimbaSAC`` resolves ``"auto"`` to ``"channel"`` on
-#: the paper's envs (``vsimba/...`` ids), so their runs compute what the paper's port computes.
+#: the paper's envs with colour frames (``sb3_vsimba.guards``), so their runs compute what the paper's port computes.
 AUTO_IMAGE_INPUT_NORMALIZATION = "frame"
+#: The per-pixel LayerNorms, which map every pixel whose channels are equal (gray, white, black, a single channel) to
+#: one value: content of that kind is invisible behind them.
+GRAY_BLIND_INPUT_NORMALIZATIONS = frozenset({"channel", "shift"})
 
 
 def image_input_normalization(value: bool | str) -> str | None:
     """The encoder's input normalisation named by ``input_normalization``.
 
-    :param value: ``"channel"``, ``"shift"``, ``"frame"``, ``"auto"`` (:data:`AUTO_IMAGE_INPUT_NORMALIZATION`),
-        ``True`` (``"channel"``, what the encoder computed before the other choices existed) or ``False`` (none:
-        Table 1 (b))
+    :param value: ``"channel"``, ``"shift"``, ``"frame"``, ``"shift-l2"``, ``"auto"``
+        (:data:`AUTO_IMAGE_INPUT_NORMALIZATION`), ``True`` (``"channel"``, what the encoder computed before the other
+        choices existed) or ``False`` (none: Table 1 (b))
     :return: a key of :data:`IMAGE_INPUT_NORMALIZATIONS`, or ``None`` for no input normalisation
     """
     if value is True:
@@ -413,10 +417,11 @@ class VSimbaEncoder(BaseFeaturesExtractor):
     ``features_dim = 5 * 5 * 32 = 800``.
 
     The input normalisation is one of :data:`IMAGE_INPUT_NORMALIZATIONS`: the public port's per-pixel channel
-    LayerNorm (``"channel"``: blind to gray content), the paper's shift-and-LayerNorm (``"shift"``: blind to gray
-    content too, see :class:`ShiftChannelLayerNorm`) or a LayerNorm over the whole frame stack (``"frame"``: keeps
-    brightness). ``"auto"`` is ``"frame"`` here; ``VSimbaSAC`` makes it ``"channel"`` on the paper's envs
-    (docs/recipe.md, Encoder).
+    LayerNorm (``"channel"``: blind to gray content), the paper footnote's "shift-and-LN" read as a LayerNorm after
+    the shift (``"shift"``: blind to gray content too, see :class:`ShiftChannelLayerNorm`), SimbaV2's own per-pixel
+    shift and l2 normalisation (``"shift-l2"``: keeps brightness, :class:`ShiftL2Norm`) or a LayerNorm over the whole
+    frame stack (``"frame"``: keeps brightness). ``"auto"`` is ``"frame"`` here; ``VSimbaSAC`` makes it ``"channel"``
+    on the paper's envs with colour frames (docs/recipe.md, Encoder).
 
     Accepts channel-first images of any channel count (a frame stack) whose height and width survive the
     downsampling: with the default two blocks, at least 15 pixels on each side (the output size is
@@ -498,6 +503,35 @@ class VSimbaEncoder(BaseFeaturesExtractor):
         stem_h, stem_w = (height + 1) // 2, (width + 1) // 2
         expanded = expansion * hidden_channels * (stem_h // 2) * (stem_w // 2) if num_blocks else 0
         self._largest_map = max(n_channels * height * width, hidden_channels * stem_h * stem_w, expanded)
+
+    def switch_input_normalization(self, mode: str) -> None:
+        """Replace the input normalisation by ``mode`` in place, keeping its learned scale and bias (the same
+        parameter objects, so optimisers and state-dict keys stay valid). Only between normalisations with the same
+        output channels and parameters: ``"channel"`` and ``"frame"``, the two that ``"auto"`` chooses from.
+
+        :param mode: a key of :data:`IMAGE_INPUT_NORMALIZATIONS`
+        """
+        old = self.input_norm
+        if not isinstance(old, (ChannelLayerNorm, FrameLayerNorm)) or mode not in ("channel", "frame"):
+            raise InvalidValueError(
+                f"VSimbaEncoder: input_normalization {self.input_normalization!r} cannot become {mode!r} in place "
+                "(only 'channel' and 'frame' share their parameters): build a new model with it."
+            )
+        new = IMAGE_INPUT_NORMALIZATIONS[mode](old.out_channels, affine=old.weight is not None)
+        if old.weight is not None:
+            new.norm.weight, new.norm.bias = old.norm.weight, old.norm.bias
+        self.input_norm, self.input_normalization = new.to(self.stem.weight.device), mode
+
+    def normalized_input(self, observations: th.Tensor) -> th.Tensor:
+        """The input normalisation's output (after its scale and bias) for ``observations`` as :meth:`forward` takes
+        them: what the stem convolution sees, for diagnostics.
+
+        :param observations: uint8 pixels, or images scaled to [0, 1]
+        :return: the ``(B, C', H, W)`` map
+        """
+        x = observations.to(self.stem.weight.dtype)
+        x = x / 255.0 - self.offset if observations.dtype == th.uint8 else x - self.offset
+        return self.input_norm(x.contiguous(memory_format=th.channels_last))
 
     #: uint8 images may be passed unscaled: the encoder maps them to ``x / 255`` itself (see the module docstring).
     scales_uint8_images = True
@@ -748,6 +782,29 @@ class SimbaStateExtractor(BaseFeaturesExtractor):
         return shift_and_l2_normalize(self.normalizer(x))
 
 
+def per_key_input_normalization(
+    value: bool | str | dict[str, bool | str], image_keys: list[str]
+) -> dict[str, bool | str]:
+    """The input normalisation of each image key of a ``Dict`` observation, checked.
+
+    :param value: one for every key (:func:`image_input_normalization`), or a dict with one per image key
+    :param image_keys: the observation's image keys
+    :return: ``{key: value}``
+    :raises InvalidValueError: for an unknown name, or a dict whose keys are not the image keys
+    """
+    if not isinstance(value, dict):
+        image_input_normalization(value)  # refused here even without image keys
+        return dict.fromkeys(image_keys, value)
+    if set(value) != set(image_keys):
+        raise InvalidValueError(
+            f"input_normalization={value!r} must name every image key of the observations once: "
+            f"{sorted(image_keys)} (or pass one value for all of them)."
+        )
+    for mode in value.values():
+        image_input_normalization(mode)
+    return dict(value)
+
+
 class VSimbaCombinedExtractor(BaseFeaturesExtractor):
     """``MultiInputPolicy`` features for ``Dict`` observations: a :class:`VSimbaEncoder` per image key, and the
     vector keys concatenated (in sorted key order) through one :class:`SimbaStateExtractor`; the parts are
@@ -756,8 +813,9 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
     :param observation_space: a ``Dict`` of image and vector ``Box`` spaces
     :param normalized_image: image keys hold already-scaled floats
     :param encoder_kwargs: keyword arguments of each :class:`VSimbaEncoder`
-    :param input_normalization: the encoders' input normalisation (:func:`image_input_normalization`); the vector
-        extractor keeps its normalisation unless it is ``False`` (Table 1 (b))
+    :param input_normalization: the encoders' input normalisation (:func:`image_input_normalization`), or a dict of
+        one per image key (``VSimbaSAC``'s ``"auto"`` decides per key); the vector extractor keeps its normalisation
+        unless it is ``False`` (Table 1 (b))
     :param use_layer_norm: forwarded to the encoders (Table 1 (a)); named here, not left to ``encoder_kwargs``, so
         that the policy, which forwards the switches an extractor's signature names, reaches the encoders
     :param layer_norm_affine: forwarded to the encoders (Table 1 (c))
@@ -771,7 +829,7 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         self,
         observation_space: spaces.Dict,
         normalized_image: bool = False,
-        input_normalization: bool | str = "auto",
+        input_normalization: bool | str | dict[str, bool | str] = "auto",
         use_layer_norm: bool = True,
         layer_norm_affine: bool = True,
         use_residual: bool = True,
@@ -788,11 +846,12 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
             )
         image_keys = sorted(k for k, s in observation_space.spaces.items() if is_image_space(s, normalized_image=True))
         vector_keys = sorted(k for k in observation_space.spaces if k not in image_keys)
+        per_key = per_key_input_normalization(input_normalization, image_keys)
         encoders = {
             key: VSimbaEncoder(
                 observation_space[key],
                 normalized_image=normalized_image,
-                input_normalization=input_normalization,
+                input_normalization=per_key[key],
                 use_layer_norm=use_layer_norm,
                 layer_norm_affine=layer_norm_affine,
                 use_residual=use_residual,
@@ -804,7 +863,6 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         # SB3's preprocessing one-hot encodes Discrete keys before the extractor: their width is the flattened one.
         vector_dim = sum(get_flattened_obs_dim(observation_space[k]) for k in vector_keys)
         vector_space = spaces.Box(-np.inf, np.inf, (vector_dim,), np.float32)
-        image_input_normalization(input_normalization)  # refused here even without image keys
         vector = SimbaStateExtractor(vector_space, input_normalization is not False) if vector_keys else None
         features_dim = sum(e.features_dim for e in encoders.values()) + (vector.features_dim if vector else 0)
         super().__init__(observation_space, features_dim=features_dim)
@@ -831,3 +889,17 @@ class VSimbaCombinedExtractor(BaseFeaturesExtractor):
         if self.vector is not None:
             parts.append(self.vector(self._vector_input(observations)))
         return th.cat(parts, dim=1)
+
+
+def image_encoders(extractor: nn.Module) -> dict[str, VSimbaEncoder]:
+    """The V-Simba image encoders of a features extractor by image key: ``{"": extractor}`` for a
+    :class:`VSimbaEncoder`, one per image key for a :class:`VSimbaCombinedExtractor`, none otherwise.
+
+    :param extractor: a features extractor
+    :return: ``{key: encoder}``
+    """
+    if isinstance(extractor, VSimbaEncoder):
+        return {"": extractor}
+    if isinstance(extractor, VSimbaCombinedExtractor):
+        return {key: extractor.encoders[key] for key in extractor.image_keys}  # type: ignore[misc]
+    return {}

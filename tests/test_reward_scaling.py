@@ -18,7 +18,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from sb3_vsimba import ResumableCheckpointCallback, VecPaddedFrameStack, VecReturnScaling, VSimbaSAC, resume
-from sb3_vsimba import vsimba_sac as vsimba_sac_module
+from sb3_vsimba import guards as guards_module
 from sb3_vsimba.distributional import categorical_td_target, edge_mass, make_support
 from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.vec_env import RewardScaler, SamplingNormalizer
@@ -405,7 +405,7 @@ def clip_warnings(model: VSimbaSAC, steps: int) -> list[str]:
 
 
 def test_the_clipping_warning_fires_once_without_scaling_and_stays_silent_with_it(monkeypatch):
-    monkeypatch.setattr(vsimba_sac_module, "TARGET_CLIP_WINDOW", 20)
+    monkeypatch.setattr(guards_module, "TARGET_CLIP_WINDOW", 20)
     unscaled = clip_warnings(make_model(raw_env(frames=False), reward_scaling=False), 100)
     assert len(unscaled) == 1
     assert "reward_scaling='auto'" in unscaled[0] and "v_min=..., v_max=..." in unscaled[0]
@@ -449,8 +449,8 @@ def clip_fractions(venv: VecEnv, steps: int) -> tuple[list[float], list[str]]:
         policy_kwargs=dict(critic_hidden_dim=64, critic_num_blocks=1, actor_hidden_dim=32, action_embed_dim=16),
     )
     fractions: list[float] = []
-    watch = model._watch_target_clipping
-    model._watch_target_clipping = lambda fraction, steps_: (fractions.append(fraction), watch(fraction, steps_))
+    watch = model.guards.clipping.observe
+    model.guards.clipping.observe = lambda fraction, steps_: (fractions.append(fraction), watch(fraction, steps_))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(steps)
@@ -460,7 +460,7 @@ def clip_fractions(venv: VecEnv, steps: int) -> tuple[list[float], list[str]]:
 def test_short_time_limited_episodes_keep_the_targets_inside_the_support(monkeypatch, one_torch_thread):
     """G restarted at every time limit measures 40 steps of a 100-step horizon: the targets clip (the reference run,
     VecReturnScaling's paper default). The algorithm's scaler carries G through truncations and stays inside."""
-    monkeypatch.setattr(vsimba_sac_module, "TARGET_CLIP_WINDOW", 500)
+    monkeypatch.setattr(guards_module, "TARGET_CLIP_WINDOW", 500)
 
     def env() -> VecEnv:
         venv = DummyVecEnv([lambda: Monitor(ShortTimeLimitedEpisodes())])

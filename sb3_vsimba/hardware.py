@@ -190,9 +190,10 @@ def describe_hardware(segment: dict[str, Any]) -> list[str]:
     """A segment as short lines: the device and its model, the CPU and its share, RAM, the software versions.
 
     :param segment: one entry of :func:`read_hardware`
-    :return: e.g. ``["cuda:0 NVIDIA H100 80GB HBM3 (79.1 GiB)", "AMD EPYC 7R13: 8 of 16 CPUs, 8 torch threads",
-        "RAM 125.8 GiB", "torch 2.5.1, CUDA 12.4, cuDNN 9.1.0"]``; on the CPU the model is in the first line
-        (``["cpu AMD EPYC 7R13", "8 of 16 CPUs, 8 torch threads", ...]``)
+    :return: ``["cuda:0 <GPU name> (<memory> GiB)", "<CPU model>: <usable> of <logical> CPUs, <n> torch threads",
+        "RAM <size> GiB", "torch <version>, CUDA <version>, cuDNN <version>"]`` (the share reads ``"<logical>
+        CPUs"`` when the process may use them all); on the CPU the model is in the first line: ``["cpu <CPU model>",
+        "<usable> of <logical> CPUs, <n> torch threads", ...]``
     """
     gpu, cpu = segment.get("gpu"), segment.get("cpu") or {}
     device = str(segment.get("device", "unknown"))

@@ -413,7 +413,7 @@ def suite_curves_figure(
     """
     names = list(dict.fromkeys(name for curves in panels.values() for name in curves))
     colors = _colors(names)
-    figure = Figure(figsize=(max(4.6 * len(panels), 5.5), 3.6), layout="constrained")
+    figure = Figure(figsize=(max(4.6 * len(panels), 7.5), 3.6), layout="constrained")
     FigureCanvasAgg(figure)
     axes = figure.subplots(1, max(len(panels), 1), squeeze=False)
     for ax, (panel, curves) in zip(axes.flat, panels.items(), strict=False):

@@ -233,4 +233,4 @@ def test_figure_png_is_a_png_of_the_figure():
     png = figure_png(suite_curves_figure({"DMC": {"V-Simba": estimate(0.3)}}), dpi=50)
     assert png.startswith(b"\x89PNG\r\n\x1a\n")
     image = imread(io.BytesIO(png), format="png")
-    assert image.shape[:2] == (round(3.6 * 50), round(5.5 * 50)) and image[..., :3].std() > 0.05
+    assert image.shape[:2] == (round(3.6 * 50), round(7.5 * 50)) and image[..., :3].std() > 0.05

@@ -126,7 +126,7 @@ def _hardware_lines(machine: tuple[tuple[str, ...], ...], speeds: Sequence[RunSp
 
 
 def _machine_text(lines: tuple[str, ...]) -> str:
-    """One machine in a sentence: ``"cuda:0 NVIDIA A100 (80.0 GiB) (AMD EPYC: 16 CPUs; RAM 125.8 GiB; ...)"``."""
+    """One machine in a sentence: ``"<device and model> (<CPU share>; RAM <size> GiB; torch <version>, ...)"``."""
     device, *rest = lines
     if rest == [HARDWARE_NOT_RECORDED]:
         return f"{device} (hardware {HARDWARE_NOT_RECORDED})"

@@ -22,6 +22,8 @@ from test_checkpoints import StopAt, assert_same, buffer_data, evaluations, make
 
 from sb3_vsimba.buffers import MemoryEfficientNStepReplayBuffer
 from sb3_vsimba.checkpoints import (
+    FORMAT_VERSION,
+    CheckpointFolderInUseError,
     InsufficientDiskSpaceError,
     ResumableCheckpointCallback,
     find_checkpoints,
@@ -46,6 +48,11 @@ class RecordingPickles(ResumableCheckpointCallback):
         path = super().save_checkpoint(block)
         self.model.save_replay_buffer(self.save_path.parent / f"pickle-{path.name}.pkl")
         return path
+
+
+def pickled(tmp_path: Path, checkpoint: Any) -> Any:
+    """The live buffer that :class:`RecordingPickles` pickled right after the snapshot of ``checkpoint``."""
+    return load_from_pkl(tmp_path / f"pickle-{checkpoint.path.name}.pkl")
 
 
 def new_chunks(checkpoints: list[Any], ring: str) -> list[int]:
@@ -142,9 +149,9 @@ def test_chunks_rebuild_the_full_pickle_bitwise_and_hold_only_the_added_rows(tmp
     for checkpoint in checkpoints:
         rebuilt = read_replay_buffer(checkpoint.path)
         assert_same(buffer_data(rebuilt), buffer_data(load_from_pkl(tmp_path / f"pickle-{checkpoint.path.name}.pkl")))
-        assert checkpoint.manifest["format_version"] == 2 and set(checkpoint.manifest["sha256"]) == set(
-            checkpoint.manifest["files"]
-        )
+        assert checkpoint.manifest["format_version"] == FORMAT_VERSION == 3 and set(
+            checkpoint.manifest["sha256"]
+        ) == set(checkpoint.manifest["files"])
     # Only the chunks that the kept checkpoints name are left.
     named = {name for c in checkpoints for name in c.manifest["chunks"]}
     assert {f"{store.CHUNK_DIR}/{p.name}" for p in (tmp_path / "checkpoints" / store.CHUNK_DIR).iterdir()} == named
@@ -191,29 +198,68 @@ def test_today_s_full_pickle_checkpoints_still_resume_bitwise(tmp_path):
     assert_same(evaluations(tmp_path / "run"), evaluations(tmp_path / "ref"))
 
 
-def test_a_damaged_newest_checkpoint_is_skipped_and_the_run_ends_bitwise(tmp_path):
+def _flip(path: Path, offset: int = 100, length: int = 64) -> None:
+    """Invert ``length`` bytes of a file in place, at its size: sizes alone do not see it."""
+    with open(path, "r+b") as file:
+        file.seek(offset)
+        block = file.read(length)
+        file.seek(offset)
+        file.write(bytes(255 - b for b in block))
+
+
+def test_one_flipped_bit_in_a_chunk_both_kept_checkpoints_share_is_rebuilt_and_the_run_ends_bitwise(tmp_path):
+    """The frames that both kept checkpoints name have no second copy: one bit flipped in one of their chunks would
+    fail both. Its parity group rebuilds it, the rebuilt file is written back, and the run resumes from the newest
+    checkpoint to the uninterrupted run's end."""
     total, crash = 170, 150
     reference, _ = train_run(tmp_path / "ref", total)
     train_run(tmp_path / "run", total, stop_at=crash)
     folder = tmp_path / "run" / "checkpoints"
     *_, previous, newest = find_checkpoints(folder)
-    # A block of a chunk only the newest names overwritten at the same size: sizes still match.
-    (chunk,) = [n for n in set(newest.manifest["chunks"]) - set(previous.manifest["chunks"]) if "frames-" in n][:1]
-    with open(folder / chunk, "r+b") as file:
-        file.seek(100)
-        block = file.read(64)
-        file.seek(100)
-        file.write(bytes(255 - b for b in block))
+    shared = sorted(n for n in set(newest.manifest["chunks"]) & set(previous.manifest["chunks"]) if "/frames-" in n)
+    assert shared, "the two kept checkpoints share no frame chunk: nothing to test"
+    original = (folder / shared[0]).read_bytes()
+    with open(folder / shared[0], "r+b") as file:
+        file.seek(1234)
+        byte = file.read(1)[0]
+        file.seek(1234)
+        file.write(bytes([byte ^ 0x10]))
     assert latest_checkpoint(folder) == newest  # sizes alone do not see it
-    with pytest.warns(UserWarning, match=rf"damaged checkpoint .*{newest.path.name}: {chunk} does not match its SHA"):
+    with pytest.warns(UserWarning, match=rf"{newest.path.name}: {shared[0]} does not match its SHA-256 .* rebuilt"):
+        resumed, _ = train_run(tmp_path / "run", total, resumed=True)
+    assert (folder / shared[0]).read_bytes() == original or not (folder / shared[0]).exists()  # rotated away later
+    assert_same(snapshot(resumed), snapshot(reference))
+    assert_same(evaluations(tmp_path / "run"), evaluations(tmp_path / "ref"))
+
+
+def test_a_chunk_missing_is_rebuilt_and_two_damaged_files_of_a_group_fall_back_to_the_previous_checkpoint(tmp_path):
+    total, crash = 170, 150
+    reference, _ = train_run(tmp_path / "ref", total)
+    train_run(tmp_path / "run", total, stop_at=crash)
+    folder = tmp_path / "run" / "checkpoints"
+    *_, previous, newest = find_checkpoints(folder)
+    # A deleted chunk is a complete checkpoint still: its group rebuilds it.
+    (chunk,) = [n for n in sorted(newest.manifest["chunks"]) if "/frames-" in n][:1]
+    data = (folder / chunk).read_bytes()
+    (folder / chunk).unlink()
+    assert latest_checkpoint(folder) == newest
+    with pytest.warns(UserWarning, match=rf"{chunk} cannot be read .*; rebuilt from its parity group"):
+        assert store.read_chunk(newest.path, newest.manifest, chunk) == data
+    assert (folder / chunk).read_bytes() == data
+
+    # Two files of one group that only the newest checkpoint names: it is skipped for the previous one.
+    own = set(newest.manifest["chunks"]) - set(previous.manifest["chunks"])
+    group, members = next((g, m) for g, m in newest.manifest["parity"].items() if g in own and "frames" in g)
+    _flip(folder / group)
+    _flip(folder / members[0])
+    with pytest.warns(UserWarning, match=rf"damaged checkpoint .*{newest.path.name}: .*parity group cannot rebuild"):
         resumed, _ = train_run(tmp_path / "run", total, resumed=True)
     assert_same(snapshot(resumed), snapshot(reference))
     assert_same(evaluations(tmp_path / "run"), evaluations(tmp_path / "ref"))
 
     # Every checkpoint's state file damaged at its size: none left, the error names the folder.
     for checkpoint in find_checkpoints(folder):
-        path = checkpoint.path / "state.pkl"
-        path.write_bytes(bytes(255 - b for b in path.read_bytes()))
+        _flip(checkpoint.path / "state.pkl", 0, (checkpoint.path / "state.pkl").stat().st_size)
     with (
         pytest.warns(UserWarning, match="state.pkl does not match"),
         pytest.raises(FileNotFoundError, match=rf"No intact checkpoint in {folder}"),
@@ -269,15 +315,78 @@ def test_a_full_disk_stops_training_with_one_line_and_keeps_the_previous_checkpo
     assert state["num_timesteps"] == resumed.num_timesteps == 40
 
 
-def test_rotation_keeps_the_disk_near_one_buffer(tmp_path):
-    """K=2 kept checkpoints of a full buffer take one buffer plus the rows the newest overwrote (plus the models)."""
+def test_rotation_keeps_the_disk_near_one_buffer_plus_an_eighth_of_parity(tmp_path, monkeypatch):
+    """K=2 kept checkpoints of a full buffer take one buffer plus the rows the newest overwrote (plus the models),
+    and their parity files 1/8 of that, give or take the groups kept whole for a chunk still named."""
+    # This run's checkpoints write kilobytes: split them as a paper run's gigabytes are, into stripes of 8 chunks.
+    monkeypatch.setattr(store, "MIN_CHUNK_BYTES", 0)
     model = make_model(make_env(), buffer_size=200, learning_starts=400)  # no updates: the buffer is what counts
     callback = ResumableCheckpointCallback(20, tmp_path, keep_last=2, episode_end_wait=0)
     model.learn(400, callback=callback)
     model.save_replay_buffer(tmp_path / "full.pkl")
-    chunks = sum(p.stat().st_size for p in (tmp_path / store.CHUNK_DIR).iterdir())
+    files = list((tmp_path / store.CHUNK_DIR).iterdir())
+    parity = sum(p.stat().st_size for p in files if p.name.startswith("parity-"))
+    chunks = sum(p.stat().st_size for p in files) - parity
     full = (tmp_path / "full.pkl").stat().st_size
     # The buffer holds 200 of 203 frame rows plus the episode starts; the rows of the 20 adds between the two
     # checkpoints are kept twice: 1.1x.
     assert chunks <= 1.12 * full
+    assert parity <= 1.5 * chunks / store.PARITY_GROUP
     assert len(find_checkpoints(tmp_path)) == 2
+
+
+def test_a_new_run_refuses_a_folder_with_another_run_s_later_checkpoints(tmp_path):
+    """Run A leaves checkpoints at 60 and 80; a new run B on the same folder would have its own checkpoints mixed
+    with them (and rotated away), and a resume would continue A: it refuses at once, on one line."""
+    folder = tmp_path / "checkpoints"
+    model = make_model(make_env())
+    model.learn(81, callback=ResumableCheckpointCallback(20, folder, keep_last=2, episode_end_wait=0))
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [60, 80]
+    with pytest.raises(CheckpointFolderInUseError) as error:
+        make_model(make_env()).learn(40, callback=ResumableCheckpointCallback(20, folder, episode_end_wait=0))
+    message = str(error.value)
+    assert "\n" not in message and str(folder) in message and "checkpoint_80_steps" in message
+    assert "--resume" in message and "--checkpoint-folder" in message
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [60, 80]
+
+
+def test_a_run_resumed_from_an_older_checkpoint_keeps_its_own_newest_checkpoints(tmp_path):
+    """Resumed from 60 with keep_last=1 after checkpoints at 60 and 80: the checkpoint it writes at 70 is the
+    newest, so rotation keeps it (by steps it would keep 80 and delete 70, the base of the next one), a resume
+    continues it, and the next one builds on it."""
+    folder = tmp_path / "checkpoints"
+    make_model(make_env()).learn(81, callback=RecordingPickles(20, folder, keep_last=2, episode_end_wait=0))
+    callback = RecordingPickles(10, folder, keep_last=1, episode_end_wait=0)
+    model, _ = load_checkpoint(folder / "checkpoint_60_steps", make_env(), callback=callback)
+    model.learn(20, callback=callback, reset_num_timesteps=False)
+    (written,) = find_checkpoints(folder)
+    assert written.num_timesteps == 70 and latest_checkpoint(folder) == written
+    assert_same(buffer_data(read_replay_buffer(written.path)), buffer_data(pickled(tmp_path, written)))
+    model.learn(11, callback=callback, reset_num_timesteps=False)
+    (kept,) = find_checkpoints(folder)  # built on the one at 70
+    assert kept.num_timesteps == 81 and kept.sequence > written.sequence
+    assert_same(buffer_data(read_replay_buffer(kept.path)), buffer_data(pickled(tmp_path, kept)))
+
+
+def test_learn_twice_with_reset_num_timesteps_stores_the_live_sb3_buffer_in_every_checkpoint(tmp_path):
+    """SB3's ReplayBuffer of 40 rows, learn(80) then learn(100, reset_num_timesteps=True) with the same callback:
+    num_timesteps restarts while the buffer goes on, and the first call's 80 adds are a multiple of its size. Each
+    kept checkpoint's replay is the live buffer at its snapshot (a count from num_timesteps wrote only the newest
+    rows and restored the rest stale)."""
+    model = SAC(
+        "MlpPolicy",
+        pendulums(1),
+        buffer_size=40,
+        learning_starts=20,
+        batch_size=8,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=3,
+    )
+    callback = RecordingPickles(20, tmp_path / "checkpoints", keep_last=2, episode_end_wait=0)
+    model.learn(80, callback=callback)
+    model.learn(100, callback=callback, reset_num_timesteps=True)
+    kept = find_checkpoints(tmp_path / "checkpoints")
+    assert [c.num_timesteps for c in kept] == [60, 80]
+    assert kept[-1].sequence > kept[0].sequence
+    for checkpoint in kept:
+        assert_same(buffer_data(read_replay_buffer(checkpoint.path)), buffer_data(pickled(tmp_path, checkpoint)))

@@ -39,13 +39,16 @@ from sb3_vsimba.checkpoints.layout import (
     STATE_FILE,
     TMP_PREFIX,
     VEC_NORMALIZE_FILE,
+    CheckpointFolderInUseError,
     InsufficientDiskSpaceError,
     _fsync,
-    _remove_dir,
+    _rename_out,
     _tensors,
     _torch_variables,
     check_disk_space,
     find_checkpoints,
+    next_sequence,
+    rotate,
 )
 from sb3_vsimba.checkpoints.preemption import PreemptionSignals, stop_if_preempted
 from sb3_vsimba.checkpoints.rng import _truncate_open_episodes, episode_seeds, restart_episodes, rng_states
@@ -57,6 +60,7 @@ class _Write:
     """A checkpoint snapshotted on the training thread, written by its own thread."""
 
     steps: int
+    sequence: int
     tmp: Path
     final: Path
     files: dict[str, bytes | tuple[int, str]]  # the bytes to write, or (size, sha256) of a file written already
@@ -89,9 +93,16 @@ class ResumableCheckpointCallback(BaseCallback):
     disk (``ENOSPC``) as a one-line :class:`InsufficientDiskSpaceError`, the partial checkpoint removed and the
     previous ones intact.
 
+    The folder belongs to one run. A new run (not resumed, and this callback not used by an earlier ``learn()`` of
+    the same model) refuses, with :class:`~sb3_vsimba.checkpoints.CheckpointFolderInUseError`, a folder that holds
+    checkpoints of more steps than the model has: resume that run (:func:`resume`), or give this one another
+    folder. Checkpoints are rotated in the order they were written, so the newest is never deleted, even when a
+    run resumed from an older checkpoint writes fewer steps than the checkpoints it leaves behind.
+
     :param save_freq: agent steps between checkpoints (``num_timesteps``, summed over envs)
     :param save_path: the folder of the ``checkpoint_<steps>_steps`` folders
-    :param keep_last: complete checkpoints kept (older ones are deleted after a new one is written)
+    :param keep_last: complete checkpoints kept, the newest written (older ones are deleted after a new one is
+        written); at least 2 for a damaged model or state file to cost at most one checkpoint interval
     :param episode_end_wait: agent steps to wait for all envs to be at an episode end before the episodes in flight
         are cut (0: checkpoint at once)
     :param check_disk: check free disk space before the first checkpoint (``keep_last + 1`` of them) and each
@@ -142,6 +153,7 @@ class ResumableCheckpointCallback(BaseCallback):
         self.incremental = incremental
         self._store = ReplayStore(self.save_path)
         self._pending: _Write | None = None
+        self._sequence = 0
         #: SIGTERM / SIGUSR1 during learn(): a checkpoint at the next rollout start, then TrainingPreempted.
         self.preemption = PreemptionSignals()
 
@@ -164,9 +176,16 @@ class ResumableCheckpointCallback(BaseCallback):
         self.wait()  # a checkpoint still written since an earlier learn() call ended with an error
         self._callbacks = callback_tree(root)
         self._learn_arguments = {k: self.locals[k] for k in ("log_interval", "tb_log_name") if k in self.locals}
+        steps = self.model.num_timesteps
         if self.last_checkpoint_step is None:
-            self.last_checkpoint_step = self.model.num_timesteps
+            self._refuse_another_runs_folder(steps)
+        if self.last_checkpoint_step is None or steps < self.last_checkpoint_step:
+            # A new run, or this callback's run again with reset_num_timesteps=True: the schedule starts here.
+            self.last_checkpoint_step = steps
         self._due_since, self._last_dones = None, None
+        buffer = getattr(self.model, "replay_buffer", None)
+        if buffer is not None:
+            store.count_adds(buffer, continuing=False)  # adds since the last learn() may have gone unseen
         self.save_path.mkdir(parents=True, exist_ok=True)
         for stale in self.save_path.glob(f"{TMP_PREFIX}*"):
             # Left by a writer killed before its rename: never a complete checkpoint.
@@ -177,9 +196,26 @@ class ResumableCheckpointCallback(BaseCallback):
         self._store.collect_garbage([checkpoint.manifest for checkpoint in find_checkpoints(self.save_path)])
         if self.check_disk:
             check_disk_space(self.save_path, self.model, self.keep_last + 1)
+        self._sequence = next_sequence(self.save_path)
         self.preemption.install()
 
+    def _refuse_another_runs_folder(self, steps: int) -> None:
+        """Raise :class:`CheckpointFolderInUseError` when a new run at ``steps`` starts on a folder holding
+        checkpoints of more steps (another run's, or this run's before a restart from scratch)."""
+        ahead = [c for c in find_checkpoints(self.save_path, warn=False) if c.num_timesteps > steps]
+        if ahead:
+            newest = max(ahead, key=lambda checkpoint: checkpoint.num_timesteps)
+            raise CheckpointFolderInUseError(
+                f"The checkpoint folder {self.save_path} holds checkpoints of another run, up to {newest.path.name}, "
+                f"beyond this run's step {steps}: its checkpoints would mix with them, and a resume could continue "
+                "the other run. Continue that run instead (`sb3-vsimba train ... --resume RUN_DIR`, resume() in "
+                "Python), or give this one a folder of its own (`--checkpoint-folder DIR`, another save_path)."
+            )
+
     def _on_step(self) -> bool:
+        buffer = getattr(self.model, "replay_buffer", None)
+        if buffer is not None:
+            store.count_adds(buffer)  # before this step's add
         self._last_dones = np.asarray(self.locals["dones"], dtype=bool)
         job = self._pending
         if job is not None:  # SB3 calls on_step before it stores the step's transition
@@ -224,7 +260,7 @@ class ResumableCheckpointCallback(BaseCallback):
         steps = model.num_timesteps
         check_finite(model)
         buffer = getattr(model, "replay_buffer", None)
-        if self.check_disk and self.incremental and buffer is not None and store.buffer_rings(buffer, 0) is not None:
+        if self.check_disk and self.incremental and buffer is not None and store.buffer_rings(buffer) is not None:
             check_disk_space(self.save_path, model, 1, rotation_frees=False)  # at most every row once more
         elif self.check_disk:
             check_disk_space(self.save_path, model, 1 + min(self.keep_last, len(find_checkpoints(self.save_path))))
@@ -241,7 +277,7 @@ class ResumableCheckpointCallback(BaseCallback):
         try:
             replay = None
             if buffer is not None and self.incremental:
-                replay = self._store.snapshot(buffer, steps // model.n_envs)
+                replay = self._store.snapshot(buffer)
             files = self._snapshot_run(tmp, pickle_buffer=buffer is not None and replay is None)
             n_eval = sum(isinstance(callback, EvalCallback) for callback in self._callbacks)
             restart_episodes(model, episode_seeds(self.seed, steps, n_eval), self._callbacks)
@@ -251,7 +287,8 @@ class ResumableCheckpointCallback(BaseCallback):
             if _disk_full(error):  # the buffer's full pickle is written now
                 raise self._write_error(error, final) from error
             raise
-        job = _Write(steps, tmp, final, files, replay)
+        job = _Write(steps, self._sequence, tmp, final, files, replay)
+        self._sequence += 1
         job.thread = threading.Thread(target=self._write, args=(job,), name=f"checkpoint-{steps}", daemon=False)
         self._pending = job
         job.thread.start()
@@ -349,7 +386,7 @@ class ResumableCheckpointCallback(BaseCallback):
             if job.replay is not None:
                 written = self._store.write(job.replay, job.tmp, f"{job.steps}-{uuid.uuid4().hex[:8]}")
                 sizes[REPLAY_STATE_FILE], checksums[REPLAY_STATE_FILE] = written["state_file"]
-                extra = {"replay_buffer": written["replay_buffer"], "chunks": written["chunks"]}
+                extra = {k: written[k] for k in ("replay_buffer", "chunks", "parity")}
             for name, data in job.files.items():
                 sizes[name], checksums[name] = (
                     data if isinstance(data, tuple) else store.write_file(job.tmp / name, data)
@@ -358,6 +395,7 @@ class ResumableCheckpointCallback(BaseCallback):
             manifest = {
                 "format_version": FORMAT_VERSION,
                 "num_timesteps": job.steps,
+                "sequence": job.sequence,
                 "algorithm": f"{algorithm.__module__}:{algorithm.__qualname__}",
                 "files": dict(sorted(sizes.items())),
                 "sha256": dict(sorted(checksums.items())),
@@ -370,11 +408,8 @@ class ResumableCheckpointCallback(BaseCallback):
             if job.replay is not None:
                 self._store.committed(job.replay)
             self.last_checkpoint = job.final
-            kept = find_checkpoints(self.save_path)
-            for old in kept[: -self.keep_last]:
-                _remove_dir(old.path)
-            self._store.collect_garbage([checkpoint.manifest for checkpoint in kept[-self.keep_last :]])
-            _fsync(self.save_path)
+            kept = rotate(self.save_path, self.keep_last)
+            self._store.collect_garbage([checkpoint.manifest for checkpoint in kept])
             if self.verbose:
                 print(f"Checkpoint at {job.steps} steps: {job.final}")
         except BaseException as error:  # raised on the training thread by wait()
@@ -389,11 +424,14 @@ class ResumableCheckpointCallback(BaseCallback):
             job.done.set()
 
     def _commit(self, tmp: Path, final: Path) -> None:
-        """Make the written checkpoint ``tmp`` the complete checkpoint ``final`` (one atomic rename)."""
-        if final.exists():  # the same step written again, e.g. by a run resumed from an older checkpoint
-            _remove_dir(final)
+        """Make the written checkpoint ``tmp`` the complete checkpoint ``final`` (one atomic rename, fsync'ed before
+        an older checkpoint of the same name, moved out of the way, is deleted)."""
+        # The same step written again, e.g. by a run resumed from an older checkpoint.
+        replaced = _rename_out(final) if final.exists() else None
         os.rename(tmp, final)
         _fsync(self.save_path)
+        if replaced is not None:
+            shutil.rmtree(replaced)
 
 
 def _disk_full(error: BaseException) -> bool:

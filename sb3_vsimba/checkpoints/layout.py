@@ -22,9 +22,12 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr
 
+from sb3_vsimba.errors import UsageError
+
 #: Version of the checkpoint layout, written to every manifest (1: sizes only, the buffer's full pickle; 2: SHA-256
-#: checksums, the buffer as chunks of :mod:`sb3_vsimba.checkpoints.store` or as the full pickle). Both resume.
-FORMAT_VERSION = 2
+#: checksums, the buffer as chunks of :mod:`sb3_vsimba.checkpoints.store` or as the full pickle; 3: the order of
+#: writing, ``sequence``, and parity files that rebuild any one damaged chunk). All resume.
+FORMAT_VERSION = 3
 CHECKPOINT_PATTERN = re.compile(r"^checkpoint_(\d+)_steps$")
 TMP_PREFIX = ".tmp-"
 MANIFEST = "manifest.json"
@@ -62,6 +65,11 @@ class Checkpoint:
     path: Path
     num_timesteps: int
     manifest: dict[str, Any]
+
+    @property
+    def sequence(self) -> int:
+        """Its place in the order of writing in its folder (-1 for checkpoints of layouts before version 3)."""
+        return int(self.manifest.get("sequence", -1))
 
     @property
     def nbytes(self) -> int:
@@ -147,6 +155,11 @@ class InsufficientDiskSpaceError(OSError):
     """Not enough free disk space for the checkpoints of a run."""
 
 
+class CheckpointFolderInUseError(UsageError, FileExistsError):
+    """A new run was given a checkpoint folder that holds another run's checkpoints of more steps: its checkpoints
+    would mix with them, and a later resume could continue the other run."""
+
+
 def check_disk_space(
     save_path: str | os.PathLike, model: BaseAlgorithm, n_checkpoints: int, rotation_frees: bool = True
 ) -> CheckpointSize:
@@ -178,25 +191,43 @@ def check_disk_space(
     return size
 
 
+def _file_problem(file: Path, size: int) -> str:
+    """What is wrong with a file that should have ``size`` bytes (``""``: nothing)."""
+    try:
+        actual = file.stat().st_size
+    except OSError:
+        return "is missing"
+    return "" if actual == size else f"has {actual} bytes, {MANIFEST} says {size}"
+
+
 def _check_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
-    """The manifest of a checkpoint folder if it is complete (every listed file and replay chunk present with its
-    size; checksums are verified when the files are read), else ``None`` and what is wrong."""
+    """The manifest of a checkpoint folder if it is complete, else ``None`` and what is wrong.
+
+    Complete: every listed file present with its size, and every replay chunk too, except at most one file of each
+    parity group (:mod:`sb3_vsimba.checkpoints.store`), which the others rebuild when it is read. Checksums are
+    verified when the files are read.
+    """
     try:
         manifest = json.loads((path / MANIFEST).read_text())
     except (OSError, ValueError) as error:
         return None, f"{MANIFEST} cannot be read ({error})"
     try:
         files = {name: (path / name, size) for name, size in manifest["files"].items()}
-        files.update({name: (path.parent / name, size) for name, (size, _) in manifest.get("chunks", {}).items()})
+        chunks = {name: (path.parent / name, size) for name, (size, _) in manifest.get("chunks", {}).items()}
+        groups = {parity: [*members, parity] for parity, members in manifest.get("parity", {}).items()}
     except (KeyError, TypeError, ValueError, AttributeError):
         return None, f"{MANIFEST} is malformed"
     for name, (file, size) in files.items():
-        try:
-            actual = file.stat().st_size
-        except OSError:
-            return None, f"{name} is missing"
-        if actual != size:
-            return None, f"{name} has {actual} bytes, {MANIFEST} says {size}"
+        problem = _file_problem(file, size)
+        if problem:
+            return None, f"{name} {problem}"
+    bad = {name: problem for name, (file, size) in chunks.items() if (problem := _file_problem(file, size))}
+    if bad:
+        group_of = {name: group for group in groups.values() for name in group}
+        for name, problem in bad.items():
+            group = group_of.get(name)
+            if group is None or len(bad.keys() & set(group)) > 1:
+                return None, f"{name} {problem}"
     return manifest, ""
 
 
@@ -205,26 +236,49 @@ def _read_manifest(path: Path) -> dict[str, Any] | None:
     return _check_manifest(path)[0]
 
 
-def find_checkpoints(save_path: str | os.PathLike) -> list[Checkpoint]:
-    """The complete checkpoints in ``save_path``, oldest first; incomplete ones are skipped with a warning.
-
-    :param save_path: the folder given to :class:`ResumableCheckpointCallback`
-    :return: the checkpoints
-    """
-    root = Path(save_path)
+def _checkpoint_folders(root: Path) -> Iterator[tuple[Path, int]]:
+    """The ``checkpoint_<steps>_steps`` folders in ``root`` and their steps."""
     if not root.is_dir():
-        return []
-    checkpoints = []
+        return
     for path in root.iterdir():
         match = CHECKPOINT_PATTERN.match(path.name)
-        if match is None or not path.is_dir():
-            continue
+        if match is not None and path.is_dir():
+            yield path, int(match.group(1))
+
+
+def find_checkpoints(save_path: str | os.PathLike, warn: bool = True) -> list[Checkpoint]:
+    """The complete checkpoints in ``save_path`` in the order they were written, the newest last (checkpoints of
+    layouts before version 3, which do not record it, first, by steps); incomplete ones are skipped, with a warning
+    when ``warn``.
+
+    The order of writing, not the steps, says which checkpoint is the newest: a run resumed from an older checkpoint
+    writes checkpoints of fewer steps than those it left behind.
+
+    :param save_path: the folder given to :class:`ResumableCheckpointCallback`
+    :param warn: warn about each incomplete one
+    :return: the checkpoints
+    """
+    checkpoints = []
+    for path, steps in _checkpoint_folders(Path(save_path)):
         manifest, problem = _check_manifest(path)
         if manifest is None:
-            warnings.warn(f"Skipping the incomplete or damaged checkpoint {path}: {problem}", stacklevel=2)
+            if warn:
+                warnings.warn(f"Skipping the incomplete or damaged checkpoint {path}: {problem}", stacklevel=2)
             continue
-        checkpoints.append(Checkpoint(path, int(match.group(1)), manifest))
-    return sorted(checkpoints, key=lambda checkpoint: checkpoint.num_timesteps)
+        checkpoints.append(Checkpoint(path, steps, manifest))
+    return sorted(checkpoints, key=lambda checkpoint: (checkpoint.sequence, checkpoint.num_timesteps))
+
+
+def next_sequence(save_path: str | os.PathLike) -> int:
+    """The ``sequence`` of the next checkpoint written into ``save_path``: one more than any there, complete or
+    not."""
+    highest = -1
+    for path, _ in _checkpoint_folders(Path(save_path)):
+        try:
+            highest = max(highest, int(json.loads((path / MANIFEST).read_text()).get("sequence", -1)))
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
+    return highest + 1
 
 
 def latest_checkpoint(path: str | os.PathLike) -> Checkpoint:
@@ -258,11 +312,46 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def _remove_dir(path: Path) -> None:
-    """Delete a folder, renaming it out of the checkpoint namespace first so that a kill leaves no half folder."""
+def _rename_out(path: Path) -> Path:
+    """Rename a checkpoint folder out of the checkpoint namespace (a ``.tmp-`` name, removed at the next start if
+    the process dies), so that its deletion never leaves a half folder under a checkpoint's name."""
     doomed = path.with_name(f"{TMP_PREFIX}delete-{path.name}-{os.getpid()}")
     os.rename(path, doomed)
-    shutil.rmtree(doomed)
+    return doomed
+
+
+def rotate(save_path: Path, keep_last: int) -> list[Checkpoint]:
+    """Delete all but the ``keep_last`` complete checkpoints written last, and the incomplete or damaged ones
+    written before the oldest of those; return the kept ones. The newest checkpoint is never deleted.
+
+    The deleted folders are first renamed out and the folder fsync'ed, then removed: after a power cut an old name
+    never comes back without its files (or, once the caller deletes the unused chunks, without its chunks).
+
+    :param save_path: the checkpoint folder
+    :param keep_last: complete checkpoints to keep (at least 1)
+    :return: the kept checkpoints, oldest first
+    """
+    complete = find_checkpoints(save_path, warn=False)
+    kept = complete[-keep_last:]
+    doomed = [checkpoint.path for checkpoint in complete[:-keep_last]]
+    if kept:
+        oldest_kept = kept[0].sequence
+        complete_paths = {checkpoint.path for checkpoint in complete}
+        for path, _ in _checkpoint_folders(save_path):
+            if path in complete_paths:
+                continue
+            try:
+                sequence = int(json.loads((path / MANIFEST).read_text()).get("sequence", -1))
+            except (OSError, ValueError, TypeError, AttributeError):
+                sequence = -1
+            if sequence < oldest_kept:
+                doomed.append(path)
+    moved = [_rename_out(path) for path in doomed]
+    if moved:
+        _fsync(save_path)
+    for path in moved:
+        shutil.rmtree(path)
+    return kept
 
 
 def _copy_atomically(source: Path, target: Path) -> None:

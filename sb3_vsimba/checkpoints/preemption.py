@@ -25,9 +25,9 @@ main thread only: ``learn()`` in another thread trains without the handlers, and
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
-import sys
 import threading
 import time
 import warnings
@@ -147,7 +147,11 @@ class PreemptionSignals:
 
 
 def _say(message: str) -> None:
-    print(f"[pid {os.getpid()}] {message}", file=sys.stderr, flush=True)
+    """Write a line to stderr with one ``os.write``, safe inside a signal handler: ``print`` there raises
+    ``RuntimeError: reentrant call`` when the signal interrupts a write to ``sys.stderr`` that blocks (a progress
+    bar writing to a full pipe), and the run would end without its checkpoint."""
+    with contextlib.suppress(OSError):  # stderr closed or full (non-blocking): the message is not worth the run
+        os.write(2, f"[pid {os.getpid()}] {message}\n".encode())
 
 
 def stop_if_preempted(callback: Any) -> None:

@@ -124,11 +124,14 @@ def load_checkpoint(
 
 
 def _candidates(path: Path) -> list[Checkpoint]:
-    """The checkpoints to try, newest first: ``path`` (a checkpoint folder) and the older ones beside it, or every
-    complete one in the folder ``path``; raises ``FileNotFoundError`` when there is none."""
+    """The checkpoints to try, newest first: ``path`` (a checkpoint folder) and those written before it beside it,
+    or every complete one in the folder ``path`` in the reverse order of writing; raises ``FileNotFoundError`` when
+    there is none."""
     first = latest_checkpoint(path)
     folder = path.parent if CHECKPOINT_PATTERN.match(path.name) else path
-    older = [c for c in find_checkpoints(folder) if c.num_timesteps < first.num_timesteps]
+    written = find_checkpoints(folder, warn=False)
+    paths = [checkpoint.path for checkpoint in written]
+    older = written[: paths.index(first.path)] if first.path in paths else []
     return [first, *reversed(older)]
 
 
@@ -159,7 +162,7 @@ def _load(
             raise TypeError(f"{checkpoint.path}: the replay buffer is a {type(buffer).__name__}, not a ReplayBuffer")
         buffer.device = model.device  # as load_replay_buffer does
         model.replay_buffer = buffer  # type: ignore[attr-defined]
-        register_origin(buffer, checkpoint.path.parent, manifest, state["num_timesteps"] // model.n_envs)
+        register_origin(buffer, checkpoint.path.parent, manifest)
     elif (checkpoint.path / REPLAY_BUFFER_FILE).exists():
         expected = manifest.get("sha256", {}).get(REPLAY_BUFFER_FILE)
         if expected is not None and sha256_file(checkpoint.path / REPLAY_BUFFER_FILE) != expected:

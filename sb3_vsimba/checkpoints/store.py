@@ -7,6 +7,23 @@ most one row beside it), as new chunk files in ``<save_path>/replay_chunks/``; i
 needs with its size and SHA-256. Chunk files are written once, under a unique name, and never rewritten: when the
 buffer wraps, the overwritten rows go into new chunks, and a chunk is deleted once no kept checkpoint names it.
 
+Redundancy: chunk files are shared by the checkpoints that name them, so one damaged chunk would fail every kept
+checkpoint at once, and the replay is most of a run's data (hours of environment steps). Each checkpoint therefore
+also writes, for every :data:`PARITY_GROUP` consecutive new chunks of one array, a parity file: their XOR (each
+zero-padded to the longest). Any one missing or damaged file of a group (a chunk or the parity) is rebuilt from the
+others as it is read, checked against its checksum and written back; the manifest names each group. That costs
+``1 / PARITY_GROUP`` of the replay's bytes on disk and in writing, where two copies (mirrored chunks, or checkpoints
+with chunks of their own) would double both, and it needs nothing at resume but the files of the damaged group.
+With one damaged file anywhere, a run therefore loses at most one checkpoint interval: a damaged model, state or
+manifest file fails its checkpoint alone, and the previous one is used (``keep_last >= 2``).
+
+Counting adds: an incremental checkpoint writes the rows of the adds since the previous one, so it must know how
+many there were. :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer` counts them itself; SB3's buffers count none
+(``num_timesteps`` restarts with ``learn(reset_num_timesteps=True)`` while the buffer goes on), so
+:func:`count_adds`, called at every step by the checkpoint callback, counts the moves of their ``pos`` and keeps the
+count in the buffer (:data:`ADDS_SEEN`, pickled with it). Adds it cannot have seen (between two ``learn()`` calls
+without the callback) start a new count, and the next checkpoint then writes every row.
+
 The rows written since the previous checkpoint stay as they are until the buffer wraps round to them, so a
 background thread writes them from the live arrays while training goes on (:class:`ReplaySnapshot`); the few rows
 next to the head, which the next add may change, are copied on the training thread, and
@@ -29,6 +46,7 @@ import json
 import os
 import pickle
 import threading
+import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +60,13 @@ from sb3_vsimba.buffers import FrameStackReplayBuffer, PickledFrames
 from sb3_vsimba.checkpoints.layout import _fsync
 
 CHUNK_DIR = "replay_chunks"
+#: New chunks of one array per parity file.
+PARITY_GROUP = 8
+#: Smallest chunk file, but for an array's last one: fewer rows than this go into one chunk, with a parity as large.
+MIN_CHUNK_BYTES = 2**16
+#: The attribute of SB3's buffers that :func:`count_adds` keeps: ``[epoch, adds, pos, full, last action row]``, the
+#: epoch one more for each new count.
+ADDS_SEEN = "_checkpoint_adds_seen"
 REPLAY_STATE_FILE = "replay_state.pkl"
 #: Largest chunk file; a range of rows is split into chunks of at most this size.
 CHUNK_BYTES = 16 * 2**20
@@ -125,6 +150,8 @@ class _Ring:
     :param before: rows behind ``head`` that an add may still change
     :param after: rows from ``head`` on that are already written
     :param rows_per_add: most rows one add writes
+    :param epoch: which count ``count`` belongs to (``None`` for a buffer that counts its own adds): counts of two
+        epochs cannot be compared
     """
 
     name: str
@@ -134,6 +161,7 @@ class _Ring:
     before: int = 0
     after: int = 0
     rows_per_add: int = 1
+    epoch: int | None = None
 
     @property
     def length(self) -> int:
@@ -158,13 +186,44 @@ def _host(storage: Storage, start: int, stop: int) -> np.ndarray:
     return np.ascontiguousarray(rows)
 
 
-def buffer_rings(buffer: Any, adds: int) -> list[_Ring] | None:
+def _sb3_ring_buffer(buffer: Any) -> bool:
+    """Whether ``buffer`` has the rings of SB3's ``ReplayBuffer`` (and counts no adds of its own)."""
+    return isinstance(buffer, ReplayBuffer) and not isinstance(buffer, (DictReplayBuffer, FrameStackReplayBuffer))
+
+
+def _last_row(buffer: Any) -> bytes:
+    return np.asarray(buffer.actions[buffer.pos - 1]).tobytes()
+
+
+def count_adds(buffer: Any, continuing: bool = True) -> None:
+    """Count the adds of one of SB3's ring buffers since the previous call, from the move of its ``pos``, into
+    :data:`ADDS_SEEN`; other buffers are left alone. Called before every add (at most one a step), the count is
+    exact; a move of more than one row, or with ``continuing=False`` any change since the previous call, means adds
+    it did not see, and a new count begins.
+
+    :param buffer: the replay buffer
+    :param continuing: ``False`` where adds may have happened unseen (at the start of a ``learn()``): then the buffer
+        must be as the previous call left it (position, ``full``, the newest action row)
+    """
+    if not _sb3_ring_buffer(buffer):
+        return
+    pos, full = int(buffer.pos), bool(buffer.full)
+    seen = buffer.__dict__.get(ADDS_SEEN)
+    moved = None if seen is None else (pos - seen[2]) % buffer.buffer_size
+    unchanged = seen is not None and moved == 0 and full == seen[3] and _last_row(buffer) == seen[4]
+    if seen is None or (moved or 0) > 1 or (not continuing and not unchanged):
+        seen = [0 if seen is None else seen[0] + 1, 0, pos, full, b""]
+    else:
+        seen = [seen[0], seen[1] + moved, pos, full, b""]
+    seen[4] = _last_row(buffer)
+    buffer.__dict__[ADDS_SEEN] = seen
+
+
+def buffer_rings(buffer: Any) -> list[_Ring] | None:
     """The rings of ``buffer``, or ``None`` for a buffer that is written as a full pickle.
 
     :param buffer: the replay buffer
-    :param adds: adds since the start of the run (``num_timesteps // n_envs``), the counter of SB3's buffers,
-        which keep none
-    :return: the rings
+    :return: the rings, each with the buffer's count of adds (:func:`count_adds` for SB3's buffers)
     """
     if isinstance(buffer, FrameStackReplayBuffer):
         step, pos = buffer._n_added, buffer.pos
@@ -178,11 +237,12 @@ def buffer_rings(buffer: Any, adds: int) -> list[_Ring] | None:
             _Ring("start_frames.frames", starts.frames, starts.head % starts.capacity, starts.head, 0, 0, per_add)
         )
         return rings
-    if isinstance(buffer, ReplayBuffer) and not isinstance(buffer, DictReplayBuffer):
+    if _sb3_ring_buffer(buffer):
+        epoch, adds = buffer.__dict__.get(ADDS_SEEN, (None, 0))[:2]
         names = ["observations", "next_observations", "actions", "rewards", "dones", "timeouts"]
         # optimize_memory_usage writes the next observation into the row ahead of the head.
         present = [name for name in names if isinstance(vars(buffer).get(name), np.ndarray)]
-        return [_Ring(name, getattr(buffer, name), buffer.pos, adds, before=1, after=1) for name in present]
+        return [_Ring(name, getattr(buffer, name), buffer.pos, adds, 1, 1, 1, epoch) for name in present]
     return None
 
 
@@ -213,13 +273,59 @@ class _Mark:
     head: int
     count: int
     segments: list[list[Any]]  # [start, stop, chunk or None (zeros), first row in the chunk]
+    epoch: int | None = None
 
 
 @dataclass
 class _Base:
     buffer: weakref.ref
     marks: dict[str, _Mark]
-    chunks: dict[str, list[Any]]  # chunk name -> [size, sha256]
+    chunks: dict[str, list[Any]]  # chunk or parity file name -> [size, sha256]
+    groups: dict[str, list[str]]  # parity file name -> its chunks
+
+
+class _ParityGroups:
+    """The parity files of one checkpoint's new chunks: per array, the XOR of each :data:`PARITY_GROUP` chunks in
+    the order written (see the module docstring).
+
+    :param chunk_dir: where the files go
+    :param token: unique part of their names
+    :param size: chunks per group
+    :param written: the list of the checkpoint's new files, appended to
+    """
+
+    def __init__(self, chunk_dir: Path, token: str, size: int, written: list[Path]) -> None:
+        self.chunk_dir, self.token, self.size, self.written = chunk_dir, token, size, written
+        self._open: dict[str, tuple[list[str], np.ndarray]] = {}
+        #: parity file name -> its chunks
+        self.groups: dict[str, list[str]] = {}
+        #: parity file name -> [size, sha256]
+        self.files: dict[str, list[Any]] = {}
+
+    def add(self, ring: str, name: str, data: memoryview) -> None:
+        """Fold the new chunk ``name`` of array ``ring`` into its group's parity."""
+        values = np.frombuffer(data, dtype=np.uint8)
+        members, parity = self._open.get(ring, ([], np.zeros(0, dtype=np.uint8)))
+        if values.size > parity.size:
+            parity = np.concatenate([parity, np.zeros(values.size - parity.size, dtype=np.uint8)])
+        np.bitwise_xor(parity[: values.size], values, out=parity[: values.size])
+        members.append(name)
+        self._open[ring] = (members, parity)
+        if len(members) >= self.size:
+            self._close(ring)
+
+    def close(self) -> None:
+        """Write the parity of every group still open."""
+        for ring in list(self._open):
+            self._close(ring)
+
+    def _close(self, ring: str) -> None:
+        members, parity = self._open.pop(ring)
+        name = f"parity-{ring}-{self.token}-{len(self.groups)}.bin"
+        path = self.chunk_dir / name
+        self.written.append(path)
+        self.files[f"{CHUNK_DIR}/{name}"] = list(write_file(path, memoryview(parity)))
+        self.groups[f"{CHUNK_DIR}/{name}"] = members
 
 
 #: Buffers rebuilt by :func:`read_replay_buffer`, with what their checkpoint holds: the next checkpoint of a resumed
@@ -311,14 +417,14 @@ class ReplayStore:
             return origin[1]
         return None
 
-    def snapshot(self, buffer: Any, adds: int) -> ReplaySnapshot | None:
+    def snapshot(self, buffer: Any) -> ReplaySnapshot | None:
         """Take the snapshot of ``buffer`` for a checkpoint (on the training thread, between two adds).
 
         :param buffer: the replay buffer
-        :param adds: ``num_timesteps // n_envs``
         :return: the snapshot, or ``None`` if the buffer is written as a full pickle
         """
-        rings = buffer_rings(buffer, adds)
+        count_adds(buffer)
+        rings = buffer_rings(buffer)
         if rings is None:
             return None
         base = self._valid_base(buffer)
@@ -333,6 +439,7 @@ class ReplayStore:
             incremental = (
                 mark is not None
                 and new is not None
+                and mark.epoch == ring.epoch
                 and mark.storage() is ring.storage
                 and mark.length == length
                 and new >= 0
@@ -364,6 +471,7 @@ class ReplayStore:
                 "background": background,
                 "incremental": incremental,
                 "storage": weakref.ref(ring.storage),
+                "epoch": ring.epoch,
             }
             parent, _, attribute = ring.name.rpartition(".")
             if parent:
@@ -402,12 +510,15 @@ class ReplayStore:
             self.chunk_dir.mkdir(exist_ok=True)
             base = snapshot.base
             chunks: dict[str, list[Any]] = {}
+            groups: dict[str, list[str]] = {}
+            parity = _ParityGroups(self.chunk_dir, token, PARITY_GROUP, snapshot.written)
             segments: dict[str, list[list[Any]]] = {}
             for name, ring in snapshot.rings.items():
                 mark = None if base is None or not ring["incremental"] else base.marks[name]
                 segments[name] = [] if mark is None else [list(s) for s in mark.segments]
             if base is not None:
                 chunks.update(base.chunks)
+                groups.update(base.groups)
             for index, piece, start, stop in self._blocks(snapshot):
                 offset = piece.offset + start - piece.start
                 rows = _host(piece.source, offset, offset + stop - start)
@@ -417,12 +528,17 @@ class ReplayStore:
                     name = f"{piece.ring}-{start}-{stop}-{token}-{index}.bin"
                     path = self.chunk_dir / name
                     snapshot.written.append(path)
-                    chunks[f"{CHUNK_DIR}/{name}"] = list(write_file(path, memoryview(rows).cast("B")))
+                    data = memoryview(rows).cast("B")
+                    chunks[f"{CHUNK_DIR}/{name}"] = list(write_file(path, data))
+                    parity.add(piece.ring, f"{CHUNK_DIR}/{name}", data)
                     new = [start, stop, f"{CHUNK_DIR}/{name}", 0]
                 segments[piece.ring] = _overlay(segments[piece.ring], start, stop, [new])
                 if not piece.copied:
                     snapshot._advance(piece.ring, stop - start)
             snapshot._finish()
+            parity.close()
+            chunks.update(parity.files)
+            groups.update(parity.groups)
             _fsync(self.chunk_dir)
             state_size, state_sha = write_file(folder / REPLAY_STATE_FILE, snapshot.state)
             arrays = {}
@@ -430,18 +546,30 @@ class ReplayStore:
                 merged = [s for s in segments[name] if s[2] is not None]
                 arrays[name] = {k: ring[k] for k in ("dtype", "shape", "head", "count")} | {"segments": merged}
             used = {s[2] for entry in arrays.values() for s in entry["segments"]}
+            group_of = {member: group for group, members in groups.items() for member in members}
+            used_groups = {group_of[name] for name in used if name in group_of}
+            needed = used | used_groups | {member for group in used_groups for member in groups[group]}
             entry = {"format": "chunks", "state": REPLAY_STATE_FILE, "arrays": arrays}
             snapshot.result = _Base(
                 weakref.ref(snapshot.buffer),
                 {
-                    name: _Mark(ring["storage"], ring["length"], ring["head"], ring["count"], arrays[name]["segments"])
+                    name: _Mark(
+                        ring["storage"],
+                        ring["length"],
+                        ring["head"],
+                        ring["count"],
+                        arrays[name]["segments"],
+                        ring["epoch"],
+                    )
                     for name, ring in snapshot.rings.items()
                 },
-                {name: chunks[name] for name in used},
+                {name: chunks[name] for name in needed},
+                {group: groups[group] for group in used_groups},
             )
             return {
                 "replay_buffer": entry,
-                "chunks": {name: chunks[name] for name in sorted(used)},
+                "chunks": {name: chunks[name] for name in sorted(needed)},
+                "parity": {group: groups[group] for group in sorted(used_groups)},
                 "state_file": (state_size, state_sha),
             }
         finally:
@@ -452,10 +580,16 @@ class ReplayStore:
         """The chunks to write, ``(piece index, piece, start, stop)``: each ring's rows in the order the adds
         would overwrite them, the rings interleaved by the fraction written, so that they all progress together."""
         per_ring: dict[str, list[tuple[int, _Piece, int, int]]] = {}
+        rows = {name: 0 for name in snapshot.rings}
+        for piece in snapshot.pieces:
+            rows[piece.ring] += piece.stop - piece.start
         for index, piece in enumerate(snapshot.pieces):
             ring = snapshot.rings[piece.ring]
-            row_bytes = int(np.prod(ring["shape"][1:], dtype=np.int64)) * np.dtype(ring["dtype"]).itemsize
-            step = max(1, CHUNK_BYTES // max(row_bytes, 1))
+            row_bytes = max(1, int(np.prod(ring["shape"][1:], dtype=np.int64)) * np.dtype(ring["dtype"]).itemsize)
+            # At least PARITY_GROUP chunks where the rows allow (chunks of MIN_CHUNK_BYTES or more), so that the
+            # parity, as large as a group's largest chunk, costs 1 / PARITY_GROUP of the rows.
+            striped = max(-(-rows[piece.ring] // PARITY_GROUP), MIN_CHUNK_BYTES // row_bytes)
+            step = max(1, min(CHUNK_BYTES // row_bytes, striped))
             for start in range(piece.start, piece.stop, step):
                 per_ring.setdefault(piece.ring, []).append((index, piece, start, min(piece.stop, start + step)))
         keyed = [(i / len(blocks), block) for blocks in per_ring.values() for i, block in enumerate(blocks)]
@@ -505,6 +639,69 @@ def read_verified(checkpoint: Path, manifest: dict[str, Any], name: str) -> byte
     return data
 
 
+def _read_chunk_file(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:
+    """The bytes of one chunk or parity file, checked against its size and checksum in the manifest."""
+    size, sha = manifest["chunks"][name]
+    try:
+        data = (checkpoint.parent / name).read_bytes()
+    except OSError as error:
+        raise CorruptCheckpointError(checkpoint, name, f"cannot be read ({error.strerror})") from error
+    if len(data) != size:
+        raise CorruptCheckpointError(checkpoint, name, f"has {len(data)} bytes, the manifest {size}")
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise CorruptCheckpointError(checkpoint, name, "does not match its SHA-256 checksum in the manifest")
+    return data
+
+
+def read_chunk(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:
+    """The bytes of a chunk of a checkpoint, checked against its size and checksum; a missing or damaged chunk is
+    rebuilt from the other files of its parity group (each checked too), and the rebuilt file written back in its
+    place, with a warning.
+
+    :param checkpoint: the checkpoint folder
+    :param manifest: its manifest
+    :param name: the chunk's name, relative to the checkpoint's parent
+    :return: the bytes
+    :raises CorruptCheckpointError: if the chunk differs and its group cannot rebuild it (another of its files is
+        damaged too, or the checkpoint has no parity)
+    """
+    try:
+        return _read_chunk_file(checkpoint, manifest, name)
+    except CorruptCheckpointError as damage:
+        group = next((g for g, members in manifest.get("parity", {}).items() if name in members), None)
+        if group is None:
+            raise
+        size, sha = manifest["chunks"][name]
+        try:
+            files = [f for f in (group, *manifest["parity"][group]) if f != name]
+            others = [_read_chunk_file(checkpoint, manifest, f) for f in files]
+        except CorruptCheckpointError as second:
+            raise CorruptCheckpointError(
+                checkpoint,
+                name,
+                f"{damage.reason}, and its parity group cannot rebuild it: {second.file} {second.reason}",
+            ) from damage
+        rebuilt = np.frombuffer(others[0], dtype=np.uint8).copy()
+        for other in others[1:]:
+            values = np.frombuffer(other, dtype=np.uint8)
+            np.bitwise_xor(rebuilt[: values.size], values, out=rebuilt[: values.size])
+        data = rebuilt[:size].tobytes()
+        if hashlib.sha256(data).hexdigest() != sha:
+            raise CorruptCheckpointError(
+                checkpoint, name, f"{damage.reason}, and the rebuild from its parity group does not match either"
+            ) from damage
+        path = checkpoint.parent / name
+        repair = path.with_name(f"{path.name}.repair-{os.getpid()}")
+        write_file(repair, data)
+        os.replace(repair, path)
+        _fsync(path.parent)
+        warnings.warn(
+            f"{checkpoint}: {name} {damage.reason}; rebuilt from its parity group ({group}) and written back.",
+            stacklevel=3,
+        )
+        return data
+
+
 def read_replay_buffer(checkpoint: str | os.PathLike, manifest: dict[str, Any] | None = None) -> Any:
     """The replay buffer of a checkpoint, either format: rebuilt from its chunks (bitwise the buffer that
     ``load_replay_buffer`` gives for the full pickle of the same buffer, every chunk's size and checksum verified as
@@ -523,22 +720,13 @@ def read_replay_buffer(checkpoint: str | os.PathLike, manifest: dict[str, Any] |
             return pickle.load(file)
     entry = manifest["replay_buffer"]
     cls, state = pickle.loads(read_verified(checkpoint, manifest, entry["state"]))
-    root = checkpoint.parent
     arrays = {name: np.zeros(spec["shape"], dtype=np.dtype(spec["dtype"])) for name, spec in entry["arrays"].items()}
     by_chunk: dict[str, list[tuple[str, list[Any]]]] = {}
     for name, spec in entry["arrays"].items():
         for segment in spec["segments"]:
             by_chunk.setdefault(segment[2], []).append((name, segment))
     for chunk, uses in by_chunk.items():
-        size, sha = manifest["chunks"][chunk]
-        try:
-            data = (root / chunk).read_bytes()
-        except OSError as error:
-            raise CorruptCheckpointError(checkpoint, chunk, f"cannot be read ({error.strerror})") from error
-        if len(data) != size:
-            raise CorruptCheckpointError(checkpoint, chunk, f"has {len(data)} bytes, the manifest {size}")
-        if hashlib.sha256(data).hexdigest() != sha:
-            raise CorruptCheckpointError(checkpoint, chunk, "does not match its SHA-256 checksum in the manifest")
+        data = read_chunk(checkpoint, manifest, chunk)
         for name, (start, stop, _, first) in uses:
             target = arrays[name]
             rows = np.frombuffer(data, dtype=target.dtype).reshape(-1, *target.shape[1:])
@@ -561,17 +749,17 @@ def read_replay_buffer(checkpoint: str | os.PathLike, manifest: dict[str, Any] |
     return buffer
 
 
-def register_origin(buffer: Any, root: Path, manifest: dict[str, Any], adds: int) -> None:
+def register_origin(buffer: Any, root: Path, manifest: dict[str, Any]) -> None:
     """Record that ``buffer`` was rebuilt from the checkpoint of ``manifest`` in ``root``, so that the next
-    checkpoint into ``root`` writes only the rows added since.
+    checkpoint into ``root`` writes only the rows added since. Not for a checkpoint without parity (layout version
+    2): the next one then writes every row, with parity.
 
     :param buffer: the rebuilt buffer, as the model holds it
     :param root: the checkpoints' folder
     :param manifest: the checkpoint's manifest
-    :param adds: ``num_timesteps // n_envs`` of the checkpoint
     """
-    rings = buffer_rings(buffer, adds)
-    if rings is None:
+    rings = buffer_rings(buffer)
+    if rings is None or "parity" not in manifest:
         return
     arrays = manifest["replay_buffer"]["arrays"]
     marks = {}
@@ -579,6 +767,9 @@ def register_origin(buffer: Any, root: Path, manifest: dict[str, Any], adds: int
         spec = arrays.get(ring.name)
         if spec is None or spec["head"] != ring.head or spec["count"] != ring.count:
             return
-        marks[ring.name] = _Mark(weakref.ref(ring.storage), ring.length, ring.head, ring.count, spec["segments"])
+        marks[ring.name] = _Mark(
+            weakref.ref(ring.storage), ring.length, ring.head, ring.count, spec["segments"], ring.epoch
+        )
     chunks = {name: value for name, value in manifest["chunks"].items()}
-    _ORIGINS[buffer] = (str(Path(root).resolve()), _Base(weakref.ref(buffer), marks, chunks))
+    groups = {group: list(members) for group, members in manifest["parity"].items()}
+    _ORIGINS[buffer] = (str(Path(root).resolve()), _Base(weakref.ref(buffer), marks, chunks, groups))

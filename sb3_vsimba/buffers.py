@@ -7,6 +7,7 @@ newest frame of ``next_obs``) plus the frames of each episode's first observatio
 at sample time.
 """
 
+import contextlib
 import copy
 import logging
 import math
@@ -101,10 +102,11 @@ def _indices(storage: Storage, *indices: np.ndarray) -> tuple[np.ndarray | th.Te
     return indices
 
 
-def _take(storage: Storage, rows: np.ndarray) -> Storage:
-    """``storage[rows]`` for 1-D ``rows``; tensors use ``index_select``, a cheaper kernel than advanced indexing."""
+def _take(storage: Storage, rows: np.ndarray, out: th.Tensor | None = None) -> Storage:
+    """``storage[rows]`` for 1-D ``rows`` (into ``out`` for a tensor ``storage``); tensors use ``index_select``, a
+    cheaper kernel than advanced indexing."""
     if isinstance(storage, th.Tensor):
-        return storage.index_select(0, th.as_tensor(rows, device=storage.device))
+        return th.index_select(storage, 0, th.as_tensor(rows, device=storage.device), out=out)
     return storage[rows]
 
 
@@ -688,7 +690,8 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
         positions = np.arange(self.n_stack) + offset
         rows = (steps[:, None] + positions - self.n_stack) % self._ring_rows * self.n_envs + envs[:, None]
         ring = self.frames.reshape(self._ring_rows * self.n_envs, *self.frame_shape)
-        frames = _take(ring, rows.ravel()).reshape(len(slots), self.n_stack, *self.frame_shape)
+        out = self._gather_target(offset, len(slots))
+        frames = _take(ring, rows.ravel(), out).reshape(len(slots), self.n_stack, *self.frame_shape)
         in_sequence = self.episode_pos[slots, envs].astype(np.int64)[:, None] + positions
         sample_idx, stack_idx = np.nonzero(in_sequence < self.n_stack)
         if len(sample_idx):
@@ -696,6 +699,33 @@ class FrameStackReplayBuffer(NStepReplayBuffer):
             sample_idx, stack_idx = _indices(frames, sample_idx, stack_idx)
             frames[sample_idx, stack_idx] = self.start_frames.gather(ids)
         return self._join(frames)
+
+    #: The tensors that :meth:`gathering_into` names: (observations, next observations), or ``None``.
+    _gather_targets: tuple[th.Tensor, th.Tensor] | None = None
+
+    @contextlib.contextmanager
+    def gathering_into(self, observations: th.Tensor, next_observations: th.Tensor) -> Iterator[None]:
+        """Within the block, :meth:`sample` gathers the stacks into these two tensors (the static input buffers of a
+        captured update, :mod:`sb3_vsimba.compiled_update`) instead of new ones, so the batch's pixels are written once
+        on their device. Only where the frames are tensors on the tensors' device, the stacks channel-first and the
+        batch of their size; elsewhere sampling is as usual.
+
+        :param observations: ``(batch_size, *obs_shape)`` contiguous tensor for the observations
+        :param next_observations: the same for the next observations
+        """
+        self._gather_targets = (observations, next_observations)
+        try:
+            yield
+        finally:
+            self._gather_targets = None
+
+    def _gather_target(self, offset: int, n: int) -> th.Tensor | None:
+        """The tensor of :meth:`gathering_into` for ``n`` stacks at ``offset``, viewed as ``n * n_stack`` frames."""
+        if self._gather_targets is None or not isinstance(self.frames, th.Tensor) or not self.channels_first:
+            return None
+        out = self._gather_targets[offset]
+        fits = out.shape == (n, *self.obs_shape) and out.dtype == self.frames.dtype and out.is_contiguous()
+        return out.view(n * self.n_stack, *self.frame_shape) if fits and out.device == self.frames.device else None
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """``batch_size`` transitions drawn uniformly with replacement (so a batch may exceed the stored data).

@@ -22,6 +22,7 @@ from torch.nn import functional as F
 from sb3_vsimba.augmentations import random_shift
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
 from sb3_vsimba.buffers import FrameStackReplayBuffer, MemoryEfficientNStepReplayBuffer
+from sb3_vsimba.compiled_update import CapturedUpdate, check_compile, check_supported
 from sb3_vsimba.distributional import categorical_loss, categorical_td_target, edge_mass
 from sb3_vsimba.errors import check_auto_or_bool
 from sb3_vsimba.guards import VSimbaGuards, frame_stack_size, warn_on_paper_env_id
@@ -97,9 +98,12 @@ class VSimbaSAC(PipelineMixin, SAC):
         normalisation, never adds to it). ``False``: the algorithm adds none (the env's own normalisation, if any,
         applies as in SB3's SAC). Rewards are stored raw and scaled when sampled; the statistics are saved with the
         model. Its return restarts where the TD target stops (:func:`sb3_vsimba.guards.scaler_restart_rule`)
-    :param compile: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so parameter names
-        and saved models are unchanged). Meant for GPUs; CPU timings against eager: benchmarks/README.md, "What
-        makes (a) fast". Where ``torch.compile`` cannot run a warning says so and the networks stay eager.
+    :param compile: ``True``: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so
+        parameter names and saved models are unchanged), the step around them eager. ``"update"``: the whole gradient
+        step as one compiled function, optimiser steps included, on CUDA replayed as a CUDA graph
+        (:class:`~sb3_vsimba.compiled_update.CapturedUpdate`; refused for gSDE and optimisers other than Adam(W)).
+        Where each pays: docs/guide/speed.md, "Compiled updates". Where ``torch.compile`` cannot run a warning says so
+        and the update stays eager.
     :param overlap_env: run each update while the VecEnv's workers step (``step_async``, update, ``step_wait``;
         :class:`~sb3_vsimba.pipeline.PipelineMixin`): the update does not see the transition in flight, the rest is
         SB3's loop. ``"auto"``: on when the envs step in ``SubprocVecEnv`` workers, decided at each ``learn()``
@@ -158,7 +162,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         use_sde_at_warmup: bool = False,
         image_pad: int = 4,
         reward_scaling: bool | str = "auto",
-        compile: bool = False,
+        compile: bool | Literal["update"] = False,
         overlap_env: bool | Literal["auto"] = "auto",
         prefetch: bool = False,
         stats_window_size: int = 100,
@@ -170,7 +174,7 @@ class VSimbaSAC(PipelineMixin, SAC):
         _init_setup_model: bool = True,
     ):
         self.image_pad = image_pad
-        self.compile = compile
+        self.compile = check_compile(compile)
         self.overlap_env = check_auto_or_bool("overlap_env", overlap_env, AUTO_OVERLAP)
         self.prefetch = prefetch
         self.reward_scaling = check_auto_or_bool(
@@ -254,21 +258,28 @@ class VSimbaSAC(PipelineMixin, SAC):
             self.ent_coef_optimizer = self.policy.optimizer_class(
                 [self.log_ent_coef], lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
             )  # type: ignore[call-arg]
+        self._captured: CapturedUpdate | None = None
         if self.compile:
             self._compile_networks()
 
     def _compile_networks(self) -> None:
-        """``torch.compile`` the encoder, the actor's trunk and the critic heads (online and target) in place, after
-        checking on a tiny function that ``torch.compile`` works on this device; otherwise warn and stay eager."""
+        """``torch.compile`` the encoder, the actor's trunk and the critic heads (online and target) in place, or
+        (``compile="update"``) capture the whole gradient step, after checking on a tiny function that
+        ``torch.compile`` works on this device; otherwise warn and stay eager."""
+        if self.compile == "update":
+            check_supported(self)  # refused before any work, with or without a compiler
         try:
             probe = th.compile(lambda x: th.relu(x) * 2.0)
             probe(th.ones(8, device=self.device))
         except Exception as error:  # torch.compile fails in many ways where it is unsupported
             warnings.warn(
-                f"VSimbaSAC(compile=True): torch.compile does not work on {self.device} here "
+                f"VSimbaSAC(compile={self.compile!r}): torch.compile does not work on {self.device} here "
                 f"({type(error).__name__}: {(str(error).splitlines() or [''])[0]}); the networks stay eager.",
                 stacklevel=3,
             )
+            return
+        if self.compile == "update":
+            self._captured = CapturedUpdate(self, self._log_keys())
             return
         modules = [self.critic.features_extractor, self.actor.trunk, self.critic.q_networks, self.critic_target]
         if not self.policy.share_features_extractor:
@@ -277,7 +288,7 @@ class VSimbaSAC(PipelineMixin, SAC):
             module.compile()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "guards"]
+        return [*super()._excluded_save_params(), "guards", "_captured"]
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
@@ -335,26 +346,32 @@ class VSimbaSAC(PipelineMixin, SAC):
         self._update_learning_rate(optimizers)
         self.guards.before_train()
 
-        names = ("actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean")
-        logs: dict[str, list[th.Tensor]] = {k: [] for k in names}
-        if self.ent_coef_optimizer is not None:
-            logs["ent_coef_loss"] = []
-        if self.critic.q_networks.categorical:
-            logs["target_clip_fraction"] = []
-
-        self._train_steps(gradient_steps, batch_size, logs)
+        keys = self._log_keys()
+        if self._captured is not None:
+            rows = self._captured.train_steps(gradient_steps, batch_size)
+        else:
+            rows = self._train_steps(gradient_steps, batch_size, keys)
         # One host synchronisation per train() call, for all logged scalars together (and the finiteness check).
-        values = th.stack([th.stack(v).float().mean() for v in logs.values()]).cpu().tolist()
-        means = dict(zip(logs, values, strict=True))
+        means = dict(zip(keys, th.stack(rows).mean(0).cpu().tolist(), strict=True))
         self.guards.after_train(means, gradient_steps)  # stops on a non-finite value
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, value in means.items():
             self.logger.record(f"train/{key}", value)
 
-    def _train_steps(self, gradient_steps: int, batch_size: int, logs: dict[str, list[th.Tensor]]) -> None:
-        """The gradient steps of :meth:`train`, in the order of docs/recipe.md, Who trains what, collecting the logged
-        scalars as tensors."""
+    def _log_keys(self) -> list[str]:
+        """The scalars each gradient step logs, in the order of its row of logs."""
+        keys = ["actor_loss", "critic_loss", "ent_coef", "entropy", "q_mean"]
+        if self.ent_coef_optimizer is not None:
+            keys.append("ent_coef_loss")
+        return keys + (["target_clip_fraction"] if self.critic.q_networks.categorical else [])
+
+    def _train_steps(self, gradient_steps: int, batch_size: int, keys: list[str]) -> list[th.Tensor]:
+        """The gradient steps of :meth:`train`, in the order of docs/recipe.md, Who trains what.
+
+        :return: per step, the logged scalars (``keys``) as one tensor
+        """
+        rows = []
         actor_params = self.actor.optimizer.param_groups[0]["params"]
         encoder = self.critic.features_extractor
         q_networks = self.critic.q_networks
@@ -383,12 +400,13 @@ class VSimbaSAC(PipelineMixin, SAC):
 
             # 2. Temperature: alpha * (H - H_target), the entropy H a constant from the actor step.
             entropy = -log_prob.detach().mean()
+            logs = dict(ent_coef=actor_alpha.reshape(()), entropy=entropy)  # as SB3: the alpha the actor loss used
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 ent_coef_loss = (th.exp(self.log_ent_coef) * (entropy - self.target_entropy)).sum()
                 self.ent_coef_optimizer.zero_grad()
                 ent_coef_loss.backward()
                 self.ent_coef_optimizer.step()
-                logs["ent_coef_loss"].append(ent_coef_loss.detach())
+                logs["ent_coef_loss"] = ent_coef_loss.detach()
                 alpha = self._ent_coef()
 
             # 3. Critic and encoder, towards the target of the new actor and temperature (with its own encoder, when
@@ -406,13 +424,11 @@ class VSimbaSAC(PipelineMixin, SAC):
                 with th.no_grad():
                     th._foreach_lerp_(list(self.critic_target.parameters()), list(q_networks.parameters()), self.tau)
 
-            logs["actor_loss"].append(actor_loss.detach())
-            logs["critic_loss"].append(critic_loss.detach())
-            logs["ent_coef"].append(actor_alpha.reshape(()))  # as SB3: the value the actor loss used
-            logs["entropy"].append(entropy)
-            logs["q_mean"].append(q_pi.detach().mean())
-            if "target_clip_fraction" in logs:
-                logs["target_clip_fraction"].append(edge_mass(target))
+            logs.update(actor_loss=actor_loss.detach(), critic_loss=critic_loss.detach(), q_mean=q_pi.detach().mean())
+            if "target_clip_fraction" in keys:
+                logs["target_clip_fraction"] = edge_mass(target)
+            rows.append(th.stack([logs[key] for key in keys]))
+        return rows
 
     def _augment(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor | dict[str, th.Tensor]:
         """Random-shift every image of an observation batch (uint8, before any float conversion)."""

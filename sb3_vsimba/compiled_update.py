@@ -1,0 +1,566 @@
+"""The whole gradient step of ``VSimbaSAC(compile="update")`` as one captured function (docs/guide/speed.md,
+"Compiled updates"; the update itself: docs/recipe.md, Who trains what, Losses, Optimiser).
+
+Eager PyTorch runs a V-Simba gradient step as hundreds of separate operator calls: the augmentation, three
+forward and backward passes, three optimiser steps, the target lerp and the logged scalars, each call paying
+Python, the dispatcher and (on a GPU) a kernel launch. ``compile=True`` compiles the networks but leaves that
+glue eager. Here the step is one function of tensors that ``torch.compile`` traces whole (``fullgraph=True``):
+
+- the gradients come from ``torch.func`` (``vjp`` of the encoder, ``grad`` of the actor and critic losses, over
+  ``functional_call`` of the policy's own modules), so forward and backward of all three losses land in one
+  inference graph: one compiled-region call per gradient step, no autograd graph at run time;
+- the optimisers are stepped inside it by ``torch.optim``'s functional Adam(W) on the optimisers' own state tensors
+  (``exp_avg``, ``exp_avg_sq``, ``step``), so ``optimizer.state_dict()``, ``save``/``load`` and checkpoints stay those
+  of eager mode and interchangeable with it; the learning rate is a tensor filled from the param group at every
+  ``train()`` call, so schedules change it without a recompilation;
+- the random numbers (the shifts of the augmentation, the actor's and the target's Gaussian noise) are drawn before
+  the call, by the same calls in the same order as the eager step draws them, into static input buffers. The captured
+  step so sees the eager step's numbers: after a seeded run the two modes differ by float reassociation only;
+- the batch is copied into the same static buffers (with frames stored on the batches' device and no prefetching,
+  the buffer gathers the frames into them directly), and the logged scalars come back as one tensor, read with the
+  other ``train()`` values at its single host synchronisation.
+
+On CUDA the same compiled step is then recorded once as a CUDA graph (``torch.cuda.CUDAGraph``, after two warm-up
+steps) and replayed: one graph launch per gradient step. Its inputs are the static buffers, the parameters and the
+optimiser states, whose addresses the graph keeps; the graph is recorded again when an optimiser's state tensors are
+replaced (``optimizer.load_state_dict``). Where recording fails, a warning says why and the compiled step runs
+without the graph.
+
+Why ``torch.func`` and not compiled autograd (``torch._dynamo.config.compiled_autograd``): compiled autograd compiles
+each ``backward()`` into its own graph beside the forward graphs, so a step of three losses is at least six region
+calls with eager optimiser steps between them, and it traces the autograd graph anew at every call; the functional
+step is one region, its backward fused with its forward (measured: benchmarks/README.md, "Compiled updates").
+
+What it does not capture is refused before training (:func:`check_supported`): gSDE (its exploration matrix is
+resampled through ``torch.distributions`` at every step) and optimisers other than Adam and AdamW.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import warnings
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import torch as th
+from stable_baselines3.common import preprocessing
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from torch import nn
+from torch.func import functional_call, grad_and_value, vjp
+from torch.nn import functional as F
+from torch.optim.adam import adam
+
+from sb3_vsimba.buffers import FrameStackReplayBuffer
+from sb3_vsimba.distributional import categorical_td_target, edge_mass
+from sb3_vsimba.errors import InvalidValueError
+
+if TYPE_CHECKING:
+    from sb3_vsimba.vsimba_sac import VSimbaSAC
+
+#: ``torch.compile`` keyword arguments of the captured step (tests swap the backend for a cheaper one).
+COMPILE_KWARGS: dict[str, Any] = dict(backend="inductor", fullgraph=True, dynamic=False)
+#: Gradient steps run compiled before the CUDA graph is recorded (the first compiles, the second settles memory).
+CUDA_GRAPH_WARMUP = 2
+
+
+def check_compile(value: Any) -> bool | str:
+    """``VSimbaSAC``'s ``compile``: ``False``, ``True`` or ``"update"``; anything else is refused.
+
+    :param value: what was passed
+    :return: the setting
+    """
+    if isinstance(value, bool) or value == "update":
+        return value
+    raise InvalidValueError(
+        f"compile must be False (eager), True (the networks compiled) or 'update' (the whole gradient step "
+        f"compiled), got {value!r}"
+    )
+
+
+def check_supported(model: VSimbaSAC) -> None:
+    """Refuse, naming the fix, what the captured step does not compute as the eager step does.
+
+    :param model: the model whose update would be captured
+    """
+    fix = "use compile=True (the networks compiled, the step eager) or compile=False"
+    if model.use_sde:
+        raise InvalidValueError(
+            f"VSimbaSAC(compile='update') does not capture gSDE (use_sde=True): its exploration matrix is resampled "
+            f"through torch.distributions at every gradient step. Pass use_sde=False, or {fix}."
+        )
+    optimizers = [model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer]
+    for optimizer in optimizers:
+        if optimizer is not None and type(optimizer) not in (th.optim.Adam, th.optim.AdamW):
+            raise InvalidValueError(
+                f"VSimbaSAC(compile='update') steps the optimisers inside the captured step with torch.optim's "
+                f"functional Adam, but this model has a {type(optimizer).__name__}: pass "
+                f"policy_kwargs=dict(optimizer_class=th.optim.AdamW) (the paper's) or Adam, or {fix}."
+            )
+        if optimizer is not None and any(group.get("differentiable") for group in optimizer.param_groups):
+            raise InvalidValueError(
+                f"VSimbaSAC(compile='update') cannot step a differentiable={True} optimiser: {fix}."
+            )
+
+
+def shift_images(images: th.Tensor, shifts: th.Tensor) -> th.Tensor:
+    """:func:`~sb3_vsimba.augmentations.random_shift` with the offsets given: ``shifts`` ``(B, 2)`` in
+    ``[-pad, pad]`` (rows, columns), the edges replicated. The same gather, so the same result for the same offsets.
+
+    :param images: ``(B, C, H, W)`` batch
+    :param shifts: ``(B, 2)`` integer offsets
+    :return: the shifted batch, ``channels_last``
+    """
+    batch, _, height, width = images.shape
+    device = images.device
+    rows = (th.arange(height, device=device).unsqueeze(0) + shifts[:, :1]).clamp_(0, height - 1)
+    cols = (th.arange(width, device=device).unsqueeze(0) + shifts[:, 1:]).clamp_(0, width - 1)
+    batch_index = th.arange(batch, device=device).view(batch, 1, 1)
+    return images[batch_index, :, rows.unsqueeze(2), cols.unsqueeze(1)].permute(0, 3, 1, 2)
+
+
+def squashed_gaussian(mean: th.Tensor, log_std: th.Tensor, noise: th.Tensor, epsilon: float) -> tuple[th.Tensor, ...]:
+    """:meth:`~sb3_vsimba.policies.VSimbaActor.action_log_prob_from_features` with its standard normal ``noise``
+    given: the actions ``tanh(mean + noise * std)`` and their tanh-corrected log-probabilities.
+
+    :param mean: ``(B, A)`` pre-tanh means
+    :param log_std: ``(B, A)`` log standard deviations
+    :param noise: ``(B, A)`` standard normal draws
+    :param epsilon: the tanh correction's ``1e-6``
+    :return: actions ``(B, A)`` and log-probabilities ``(B,)``
+    """
+    actions = th.tanh(mean + noise * log_std.exp())
+    log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
+    return actions, log_prob - th.log(1 - actions.square() + epsilon).sum(-1)
+
+
+class _Root(nn.Module):
+    """The policy under one root, so that one ``functional_call`` swaps in any of its parameters for a call of any
+    function of its modules (the methods of the actor and critic, not only ``forward``)."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, function: Callable[..., Any], *args: Any) -> Any:
+        return function(*args)
+
+
+class _GroupState(NamedTuple):
+    """An optimiser param group's tensors for the functional Adam: the optimiser's own state tensors."""
+
+    params: list[str]
+    exp_avgs: list[th.Tensor]
+    exp_avg_sqs: list[th.Tensor]
+    max_exp_avg_sqs: list[th.Tensor]
+    steps: list[th.Tensor]
+
+
+class _Draws(NamedTuple):
+    """The random numbers of one gradient step, in the order the eager step draws them."""
+
+    obs_shifts: dict[str, th.Tensor]
+    next_obs_shifts: dict[str, th.Tensor]
+    actor_noise: th.Tensor
+    target_noise: th.Tensor
+
+
+class CapturedUpdate:
+    """One gradient step of a :class:`~sb3_vsimba.vsimba_sac.VSimbaSAC` (its ``_train_steps`` loop body) as one
+    compiled function, with the optimisers stepped inside it (module docstring).
+
+    :param model: the model; its policy, optimisers and temperature are used (and updated) in place
+    :param log_keys: the logged scalars, in the order the returned row holds them (``train()``'s keys)
+    """
+
+    def __init__(self, model: VSimbaSAC, log_keys: list[str]):
+        check_supported(model)
+        # SB3's preprocessing of Dict observations asks of each key's space whether it holds images; the answer is a
+        # constant of the space, which the compiler would otherwise trace as a NumPy computation and branch on.
+        th.compiler.assume_constant_result(preprocessing.is_image_space)
+        self.model = model
+        self.log_keys = list(log_keys)
+        self._root = _Root(model.policy)
+        names = {id(p): name for name, p in self._root.named_parameters()}
+        self._encoder_names = [names[id(p)] for p in model.critic.features_extractor.parameters()]
+        self._q_names = [names[id(p)] for p in model.critic.q_networks.parameters()]
+        self._target_names = [names[id(p)] for p in model.critic_target.parameters()]
+        self._actor_names = [names[id(p)] for p in model.policy.actor_parameters()]
+        self._names = names
+        self._params = dict(self._root.named_parameters())
+        self._device = model.device
+        #: Replay the step as a CUDA graph (on CUDA devices).
+        self.use_graph = self._device.type == "cuda"
+        self._step = th.compile(self._gradient_step, **COMPILE_KWARGS)
+        self._static: tuple[ReplayBufferSamples, _Draws] | None = None
+        self._lrs: list[list[th.Tensor]] = []
+        self._graph: th.cuda.CUDAGraph | None = None
+        self._graph_output: th.Tensor | None = None
+        self._graph_inputs: list[int] = []
+        self._graph_failed = False
+        self._calls = 0
+
+    # ------------------------------------------------------------------------------------------- inputs
+
+    def _optimizers(self) -> list[th.optim.Optimizer]:
+        model = self.model
+        optimizers = [model.actor.optimizer, model.critic.optimizer]
+        return optimizers + ([model.ent_coef_optimizer] if model.ent_coef_optimizer is not None else [])
+
+    def _group_states(self) -> list[list[_GroupState]]:
+        """Each optimiser's param groups with their state tensors, initialised as ``optimizer.step()`` would (the
+        same dtypes and devices, so that eager steps can follow captured ones)."""
+        states = []
+        for optimizer in self._optimizers():
+            groups = []
+            for group in optimizer.param_groups:
+                if self._device.type == "cuda" and not (group["capturable"] or group["fused"]):
+                    # A CUDA graph reads the step counts on the device, as a capturable (or fused) Adam keeps them.
+                    group["capturable"] = True
+                for p in group["params"]:
+                    if not optimizer.state[p]:
+                        optimizer.state[p].update(_initial_state(p, group))
+                    elif group["capturable"] and optimizer.state[p]["step"].device != p.device:
+                        optimizer.state[p]["step"] = optimizer.state[p]["step"].to(p.device)
+                state = [optimizer.state[p] for p in group["params"]]
+                groups.append(
+                    _GroupState(
+                        [self._names.get(id(p), "log_ent_coef") for p in group["params"]],
+                        [s["exp_avg"] for s in state],
+                        [s["exp_avg_sq"] for s in state],
+                        [s["max_exp_avg_sq"] for s in state] if group["amsgrad"] else [],
+                        [s["step"] for s in state],
+                    )
+                )
+            states.append(groups)
+        return states
+
+    def _configs(self) -> tuple[tuple[tuple[Any, ...], ...], ...]:
+        """The param groups' hyperparameters other than the learning rate (constants of the compiled step)."""
+        return tuple(
+            tuple(
+                (
+                    float(group["betas"][0]),
+                    float(group["betas"][1]),
+                    float(group["weight_decay"]),
+                    float(group["eps"]),
+                    bool(group["amsgrad"]),
+                    bool(group["maximize"]),
+                    isinstance(optimizer, th.optim.AdamW) or bool(group.get("decoupled_weight_decay", False)),
+                )
+                for group in optimizer.param_groups
+            )
+            for optimizer in self._optimizers()
+        )
+
+    def set_learning_rates(self) -> None:
+        """Copy the param groups' learning rates (set by SB3's schedule) into the step's learning-rate tensors: one
+        fill per group and ``train()`` call, no recompilation."""
+        optimizers = self._optimizers()
+        if [len(o.param_groups) for o in optimizers] != [len(lrs) for lrs in self._lrs]:
+            self._lrs = [
+                [th.zeros((), device=self._device) for _ in optimizer.param_groups] for optimizer in optimizers
+            ]
+        for optimizer, lrs in zip(optimizers, self._lrs, strict=True):
+            for group, lr in zip(optimizer.param_groups, lrs, strict=True):
+                lr.fill_(group["lr"])
+
+    def _load(self, data: ReplayBufferSamples) -> tuple[ReplayBufferSamples, _Draws]:
+        """The batch in the static input buffers, and this step's random numbers drawn into theirs, by the calls and
+        in the order of the eager step (:func:`~sb3_vsimba.augmentations.random_shift` for the observations, then
+        the next observations, per image key; the actor's noise; the target's)."""
+        if self._static is None:
+            self._static = self._allocate(data)
+        batch, draws = self._static
+        for static, value in zip(_flatten(batch), _flatten(data), strict=True):
+            if value.data_ptr() != static.data_ptr():  # the buffer may have gathered the frames into it already
+                static.copy_(value, non_blocking=True)
+        pad = self.model.image_pad
+        for shifts in (draws.obs_shifts, draws.next_obs_shifts):
+            for offsets in shifts.values():
+                offsets.random_(0, 2 * pad + 1)
+        draws.actor_noise.normal_()
+        draws.target_noise.normal_()
+        return batch, draws
+
+    def _allocate(self, data: ReplayBufferSamples) -> tuple[ReplayBufferSamples, _Draws]:
+        def empty(value: Any) -> Any:
+            if isinstance(value, dict):
+                return {key: empty(v) for key, v in value.items()}
+            return None if value is None else th.empty_like(value, memory_format=th.contiguous_format)
+
+        batch = ReplayBufferSamples(*(empty(value) for value in data))
+
+        def shifts(observations: th.Tensor | dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+            images = observations if isinstance(observations, dict) else {"": observations}
+            if self.model.image_pad <= 0:
+                return {}
+            size = (data.actions.shape[0], 2)
+            return {k: th.empty(size, dtype=th.long, device=self._device) for k, v in images.items() if v.dim() == 4}
+
+        noise = th.empty_like(data.actions, dtype=th.float32)
+        draws = _Draws(shifts(data.observations), shifts(data.next_observations), noise, th.empty_like(noise))
+        return batch, draws
+
+    def static_observations(self) -> tuple[Any, Any] | None:
+        """The static buffers of the observations and next observations (for a replay buffer that gathers into
+        them), ``None`` before the first step."""
+        return None if self._static is None else (self._static[0].observations, self._static[0].next_observations)
+
+    # ------------------------------------------------------------------------------------------- running
+
+    def train_steps(self, gradient_steps: int, batch_size: int) -> list[th.Tensor]:
+        """The gradient steps of one ``train()`` call, on batches from the model's ``replay_batches``.
+
+        :param gradient_steps: gradient steps
+        :param batch_size: transitions per batch
+        :return: per step, the logged scalars (``log_keys``) as one tensor
+        """
+        model = self.model
+        self.set_learning_rates()
+        with self._gathering():
+            batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())
+            return [self(next(batches), step % model.target_update_interval == 0) for step in range(gradient_steps)]
+
+    def _gathering(self) -> contextlib.AbstractContextManager[None]:
+        """Frames stored as tensors are gathered straight into the static observation buffers (no copy of the
+        pixels); not while a background thread prefetches batches, which would write them during the step."""
+        buffer, static = self.model.replay_buffer, self.static_observations()
+        if isinstance(buffer, FrameStackReplayBuffer) and static is not None and not self.model.prefetch:
+            return buffer.gathering_into(*static)
+        return contextlib.nullcontext()
+
+    def __call__(self, data: ReplayBufferSamples, update_target: bool) -> th.Tensor:
+        """Run one gradient step on ``data``.
+
+        :param data: the replay batch
+        :param update_target: lerp the target head this step (``target_update_interval``)
+        :return: the logged scalars of the step, ``(len(log_keys),)``, in ``log_keys`` order
+        """
+        if not self._lrs:
+            self.set_learning_rates()
+        batch, draws = self._load(data)
+        args = self._arguments(batch, draws, update_target)
+        self._calls += 1
+        if self.use_graph and not self._graph_failed and self._calls > CUDA_GRAPH_WARMUP:
+            return self._replay(args)
+        with th.no_grad():
+            return self._step(*args)
+
+    def _arguments(self, batch: ReplayBufferSamples, draws: _Draws, update_target: bool) -> tuple[Any, ...]:
+        model = self.model
+        return (
+            self._params,
+            model.log_ent_coef,
+            self._group_states(),
+            self._configs(),
+            batch,
+            draws,
+            self._lrs,
+            update_target,
+        )
+
+    def _replay(self, args: tuple[Any, ...]) -> th.Tensor:
+        """The CUDA path: record the compiled step once as a CUDA graph over the static tensors, then replay it; a
+        new recording when an optimiser's state tensors were replaced (their addresses are in the graph)."""
+        inputs = [t.data_ptr() for t in _flatten(args[:3])] + [bool(args[-1])]
+        if self._graph is None or inputs != self._graph_inputs:
+            try:
+                self._record(args)
+            except Exception as error:  # capture fails in several ways where an op cannot be recorded
+                self._graph, self._graph_failed = None, True
+                warnings.warn(
+                    f"VSimbaSAC(compile='update'): the gradient step could not be recorded as a CUDA graph "
+                    f"({type(error).__name__}: {(str(error).splitlines() or [''])[0]}); it runs compiled without one.",
+                    stacklevel=3,
+                )
+                with th.no_grad():
+                    return self._step(*args)
+            self._graph_inputs = inputs
+        assert self._graph is not None and self._graph_output is not None
+        self._graph.replay()
+        return self._graph_output.clone()
+
+    def _record(self, args: tuple[Any, ...]) -> None:
+        stream = th.cuda.Stream(self._device)
+        stream.wait_stream(th.cuda.current_stream(self._device))
+        graph = th.cuda.CUDAGraph()
+        with th.cuda.stream(stream), th.no_grad(), th.cuda.graph(graph, stream=stream):
+            self._graph_output = self._step(*args)
+        th.cuda.current_stream(self._device).wait_stream(stream)
+        self._graph = graph
+
+    # ------------------------------------------------------------------------------------------- the step
+
+    def _call(self, params: dict[str, th.Tensor], function: Callable[..., Any], *args: Any) -> Any:
+        """``function(*args)`` with the policy's parameters taken from ``params``."""
+        return functional_call(self._root, params, (function, *args))
+
+    def _gradient_step(
+        self,
+        params: dict[str, th.Tensor],
+        log_ent_coef: th.Tensor | None,
+        states: list[list[_GroupState]],
+        configs: tuple[tuple[tuple[Any, ...], ...], ...],
+        batch: ReplayBufferSamples,
+        draws: _Draws,
+        lrs: list[list[th.Tensor]],
+        update_target: bool,
+    ) -> th.Tensor:
+        """The eager step of ``VSimbaSAC._train_steps``, functionally: the same losses in the same order, the
+        optimisers stepped in place."""
+        model = self.model
+        policy, critic, actor = model.policy, model.critic, model.actor
+        q_networks = critic.q_networks
+        encoder = critic.features_extractor
+        observations = self._augment(batch.observations, draws.obs_shifts)
+        next_observations = self._augment(batch.next_observations, draws.next_obs_shifts)
+        discounts = batch.discounts if batch.discounts is not None else th.full_like(batch.rewards, model.gamma)
+
+        encoder_params = {name: params[name] for name in self._encoder_names}
+        features, encoder_vjp = vjp(
+            lambda p: self._call({**params, **p}, critic.extract_features, observations, encoder), encoder_params
+        )
+        next_features = self._call(params, critic.extract_features, next_observations, encoder)
+
+        # 1. Actor, on detached features (or its own encoder's).
+        actor_alpha = alpha = th.exp(log_ent_coef) if log_ent_coef is not None else model.ent_coef_tensor
+
+        def actor_loss(actor_params: dict[str, th.Tensor]) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+            current = {**params, **actor_params}
+            actor_features = self._call(current, policy.actor_features, observations, features)
+            mean, log_std = self._call(current, actor.dist_params, actor._own(actor_features))
+            actions, log_prob = squashed_gaussian(mean, log_std, draws.actor_noise, actor.action_dist.epsilon)
+            q_pi = self._call(current, q_networks.q_values, features, actions).min(dim=0).values
+            return (actor_alpha * log_prob - q_pi).mean(), (log_prob, q_pi)
+
+        actor_params = {name: params[name] for name in self._actor_names}
+        actor_grads, (actor_loss_value, (log_prob, q_pi)) = grad_and_value(actor_loss, has_aux=True)(actor_params)
+        self._adam(0, actor_grads, params, states, configs, lrs)
+
+        # 2. Temperature: alpha * (H - H_target), the entropy a constant. d/d log_alpha = alpha * (H - H_target).
+        entropy = -log_prob.mean()
+        logs = {}
+        if log_ent_coef is not None and model.ent_coef_optimizer is not None:
+            ent_coef_loss = (th.exp(log_ent_coef) * (entropy - model.target_entropy)).sum()
+            grads = {"log_ent_coef": th.exp(log_ent_coef) * (entropy - model.target_entropy)}
+            self._adam(2, grads, {"log_ent_coef": log_ent_coef}, states, configs, lrs)
+            logs["ent_coef_loss"] = ent_coef_loss
+            alpha = th.exp(log_ent_coef)
+
+        # 3. Critic and encoder, towards the target of the new actor and temperature.
+        next_actor_features = self._call(params, policy.actor_features, next_observations, next_features)
+        mean, log_std = self._call(params, actor.dist_params, actor._own(next_actor_features))
+        next_actions, next_log_prob = squashed_gaussian(mean, log_std, draws.target_noise, actor.action_dist.epsilon)
+        target = self._target(params, next_features, next_actions, next_log_prob, batch, discounts, alpha)
+
+        def critic_loss(q_params: dict[str, th.Tensor], critic_features: th.Tensor) -> th.Tensor:
+            return self._call({**params, **q_params}, model._critic_loss_to, critic_features, batch.actions, target)
+
+        q_params = {name: params[name] for name in self._q_names}
+        (q_grads, feature_grads), critic_loss_value = grad_and_value(critic_loss, argnums=(0, 1))(q_params, features)
+        (encoder_grads,) = encoder_vjp(feature_grads)
+        self._adam(1, {**encoder_grads, **q_grads}, params, states, configs, lrs)
+
+        # 4. Target critic head.
+        if update_target:
+            th._foreach_lerp_(
+                [params[name] for name in self._target_names], [params[name] for name in self._q_names], model.tau
+            )
+
+        logs.update(
+            actor_loss=actor_loss_value,
+            critic_loss=critic_loss_value,
+            ent_coef=actor_alpha.reshape(()),
+            entropy=entropy,
+            q_mean=q_pi.mean(),
+        )
+        if q_networks.categorical:
+            logs["target_clip_fraction"] = edge_mass(target)
+        return th.stack([logs[key].reshape(()) for key in self.log_keys])
+
+    def _augment(self, observations: Any, shifts: dict[str, th.Tensor]) -> Any:
+        pad = self.model.image_pad
+        if isinstance(observations, dict):
+            return {k: shift_images(v, shifts[k] - pad) if k in shifts else v for k, v in observations.items()}
+        return shift_images(observations, shifts[""] - pad) if "" in shifts else observations
+
+    def _target(
+        self,
+        params: dict[str, th.Tensor],
+        next_features: th.Tensor,
+        next_actions: th.Tensor,
+        next_log_prob: th.Tensor,
+        batch: ReplayBufferSamples,
+        discounts: th.Tensor,
+        alpha: th.Tensor,
+    ) -> th.Tensor:
+        """``VSimbaSAC._critic_target`` for the sampled next actions."""
+        target_heads = self.model.critic_target
+        next_outputs = self._call(params, target_heads, next_features, next_actions)
+        entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
+        if self.model.critic.q_networks.categorical:
+            lowest = target_heads.expected(next_outputs).argmin(dim=0)
+            next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
+            next_probs = F.softmax(next_logits, dim=-1)
+            support = self.model.critic.q_networks.support
+            return categorical_td_target(batch.rewards, discounts, batch.dones, next_probs, entropy_bonus, support)
+        next_q = target_heads.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
+        return batch.rewards + discounts * (1.0 - batch.dones) * (next_q + entropy_bonus)
+
+    def _adam(
+        self,
+        index: int,
+        grads: dict[str, th.Tensor],
+        params: dict[str, th.Tensor],
+        states: list[list[_GroupState]],
+        configs: tuple[tuple[tuple[Any, ...], ...], ...],
+        lrs: list[list[th.Tensor]],
+    ) -> None:
+        """Optimiser ``index``'s step with torch.optim's functional Adam (capturable: no host reads) on its state."""
+        for state, config, lr in zip(states[index], configs[index], lrs[index], strict=True):
+            beta1, beta2, weight_decay, eps, amsgrad, maximize, decoupled = config
+            adam(
+                [params[name] for name in state.params],
+                [grads[name] for name in state.params],
+                state.exp_avgs,
+                state.exp_avg_sqs,
+                state.max_exp_avg_sqs,
+                state.steps,
+                foreach=True,
+                capturable=True,
+                amsgrad=amsgrad,
+                beta1=beta1,
+                beta2=beta2,
+                lr=lr,
+                weight_decay=weight_decay,
+                eps=eps,
+                maximize=maximize,
+                decoupled_weight_decay=decoupled,
+            )
+
+
+def _initial_state(param: th.Tensor, group: dict[str, Any]) -> dict[str, th.Tensor]:
+    """The state ``torch.optim.Adam._init_group`` gives a parameter at its first step."""
+    state = {
+        "step": th.zeros((), dtype=th.float32, device=param.device)
+        if group["capturable"] or group["fused"]
+        else th.tensor(0.0, dtype=th.get_default_dtype()),
+        "exp_avg": th.zeros_like(param, memory_format=th.preserve_format),
+        "exp_avg_sq": th.zeros_like(param, memory_format=th.preserve_format),
+    }
+    if group["amsgrad"]:
+        state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+    return state
+
+
+def _flatten(value: Any) -> Iterator[th.Tensor]:
+    """The tensors of nested tuples, lists and dicts, in order."""
+    if isinstance(value, th.Tensor):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _flatten(item)
+    elif isinstance(value, (tuple, list)):
+        for item in value:
+            yield from _flatten(item)

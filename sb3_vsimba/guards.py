@@ -44,6 +44,8 @@ from sb3_vsimba.vec_env import RewardScaler, VecReturnScaling
 BLINDNESS_CHECK_INTERVAL = 10_000
 #: Observations sampled from the replay buffer for a blindness check: every pair of them is compared.
 BLINDNESS_PROBES = 32
+#: Transitions the replay buffer must hold before a due check runs (a loaded model's new buffer starts empty).
+BLINDNESS_MIN_TRANSITIONS = 16
 #: Share of the probe's differing frame pairs that get the same features at or above which the check warns.
 BLIND_PAIRS_WARNING = 0.1
 #: A pixel is near-gray when its three colour channels lie within this many levels of each other.
@@ -267,11 +269,11 @@ class InputNormalizationChoice:
 
 
 def _probe_observations(model: SAC) -> th.Tensor | dict[str, th.Tensor] | None:
-    """Up to :data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees
-    them, or ``None`` while it is empty. NumPy's global RNG, which the buffers sample from, is left as it was, so
+    """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
+    or ``None`` while it holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS`. NumPy's global RNG, which the buffers sample from, is left as it was, so
     training draws the same batches with and without the check."""
     buffer = model.replay_buffer
-    if buffer is None or buffer.size() == 0:
+    if buffer is None or buffer.size() * buffer.n_envs < BLINDNESS_MIN_TRANSITIONS:
         return None
     state = np.random.get_state()
     try:

@@ -289,6 +289,12 @@ class VecReturnScaling(VecNormalize):
         """The current divisor ``max(sqrt(var_G + epsilon), G_abs_max / support_bound)``."""
         return _return_scale(self.ret_rms, self.epsilon, self.support_bound)
 
+    def __setstate__(self, state: dict) -> None:
+        """Restore a pickle (``VecReturnScaling.load``), including those written before ``restart_on_truncation``
+        existed: they restarted G at every episode end, the paper's rule and still the default."""
+        super().__setstate__(state)
+        self.__dict__.setdefault("restart_on_truncation", True)
+
     def _update_reward(self, reward: np.ndarray) -> None:
         """Update G and its statistics, refusing non-finite rewards (they would spoil every later sample)."""
         self.ret_rms, self.returns = _update_return_statistics(
@@ -345,7 +351,8 @@ class RewardScaler:
         bootstraps through them (docs/guide/reward_scaling.md, "Short episodes")
     """
 
-    #: Scalers pickled before the choice existed restarted G at every episode end.
+    #: Scalers pickled before the choice existed restarted G at every episode end. ``VSimbaSAC`` sets it again for
+    #: its env at set-up (:func:`sb3_vsimba.guards.scaler_restart_rule`).
     restart_on_truncation = True
 
     def __init__(

@@ -1,6 +1,6 @@
-"""The image input normalisation: what each choice keeps of a frame, the ``"auto"`` rule on each observation kind,
-the choice saved with the model, and the warning on features that cannot tell frames apart (docs/recipe.md,
-Encoder)."""
+"""The image input normalisation: what each choice keeps of a frame, the ``"auto"`` rule on each observation kind and
+on the frames themselves, per image key, the choice saved with the model and decided again on another env
+(docs/recipe.md, Encoder). The blindness check: tests/test_guards.py."""
 
 import warnings
 
@@ -18,8 +18,10 @@ from sb3_vsimba.torch_layers import (
     ChannelLayerNorm,
     FrameLayerNorm,
     ShiftChannelLayerNorm,
+    ShiftL2Norm,
     VSimbaEncoder,
     image_input_normalization,
+    shift_and_l2_normalize,
 )
 
 
@@ -37,9 +39,9 @@ class GraySquareEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, channels: int = 3):
+    def __init__(self, channels: int = 3, action_dim: int = 2):
         self.observation_space = spaces.Box(0, 255, (channels, 32, 32), np.uint8)
-        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+        self.action_space = spaces.Box(-1, 1, (action_dim,), np.float32)
 
     def _obs(self):
         frame = np.zeros(self.observation_space.shape, np.uint8)
@@ -68,11 +70,11 @@ def test_what_each_normalisation_keeps_of_gray_content(channels):
     space = spaces.Box(0, 255, frames.shape[1:], np.uint8)
     diff = {
         m: max_feature_difference(VSimbaEncoder(space, input_normalization=m), frames)
-        for m in ("channel", "shift", "frame", False)
+        for m in ("channel", "shift", "frame", "shift-l2", False)
     }
     assert diff["channel"] == 0.0  # every pixel's channels are equal: one value after a per-pixel LayerNorm
     assert diff["shift"] < 1e-5  # only the sign of (gray - 3.0) survives, the same for every pixel
-    assert diff["frame"] > 0.5 and diff[False] > 0.5
+    assert diff["frame"] > 0.5 and diff[False] > 0.5 and diff["shift-l2"] > 0.1
 
 
 def test_shift_keeps_the_sign_of_a_lone_gray_value():
@@ -175,18 +177,196 @@ def test_model_saved_before_the_choice_loads_the_channel_layer_norm(tmp_path):
     assert loaded.policy.encoder.input_normalization == "channel"
 
 
-@pytest.mark.parametrize("mode, warns", [("channel", True), ("frame", False)])
-def test_warning_on_features_that_cannot_tell_frames_apart(mode, warns, one_torch_thread):
-    model = vsimba(DummyVecEnv([lambda: GraySquareEnv(3)]), policy_kwargs=dict(input_normalization=mode))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        model.learn(24)
-    spread = [w for w in caught if "train/feature_spread" in str(w.message)]
-    logged = model.logger.name_to_value["train/feature_spread"]  # no episode ended: not dumped yet
-    assert (logged < 1e-3) == warns
-    if warns:
-        assert len(spread) == 1
-        message = str(spread[0].message)
-        assert "train/feature_spread = 0" in message and "input_normalization='frame'" in message
-    else:
-        assert not spread
+def test_shift_l2_keeps_brightness_and_matches_simbav2s_embedding():
+    """``"shift-l2"`` is SimbaV2's shift then l2 on each pixel: gray squares of different brightness, and
+    single-channel images, give different features where the per-pixel LayerNorms give one value."""
+    th.manual_seed(0)
+    for channels in (3, 1):
+        space = spaces.Box(0, 255, (channels, 32, 32), np.uint8)
+        encoder = VSimbaEncoder(space, input_normalization="shift-l2")
+        assert encoder.stem.in_channels == channels + 1  # the appended constant channel
+        dim, bright = square_frames(channels, value=80), square_frames(channels, value=240)
+        with th.no_grad():
+            assert (encoder(dim) - encoder(bright)).abs().max() > 0.1  # the same squares, another gray level
+        assert max_feature_difference(encoder, bright) > 0.1  # the per-pixel LayerNorms give exactly 0
+    # Its definition: [x, 3] / ||[x, 3]|| per pixel (SimbaV2's state embedding, shift_and_l2_normalize), then the
+    # per-channel affine.
+    norm = ShiftL2Norm(3).double()
+    with th.no_grad():
+        for p in norm.parameters():
+            p.add_(0.1 * th.randn_like(p))
+    x = th.rand(2, 3, 5, 6, dtype=th.float64) - 0.5
+    want = shift_and_l2_normalize(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    want = want * norm.norm.weight.view(1, -1, 1, 1) + norm.norm.bias.view(1, -1, 1, 1)
+    th.testing.assert_close(norm(x), want)
+
+
+@pytest.mark.parametrize("shape", [(9, 32, 32), (3, 16, 17)])
+def test_shift_l2_encoder_matches_the_textbook_encoder(shape):
+    """The encoder's fast path (uint8 pixels, the affine folded into the stem) against the plain NCHW encoder of
+    tests/test_fast_path.py fed the definition's output, values and gradients."""
+    from types import SimpleNamespace
+
+    from test_fast_path import outputs_and_grads, perturbed_encoder, textbook_features
+
+    th.manual_seed(0)
+    enc = perturbed_encoder(shape, input_normalization="shift-l2")
+    rest = SimpleNamespace(
+        offset=0.0, input_normalization=None, stem=enc.stem, stem_norm=enc.stem_norm, blocks=enc.blocks
+    )
+
+    def textbook(images):
+        x = images - enc.offset
+        x = th.cat([x, th.full_like(x[:, :1], 3.0)], dim=1)
+        x = x / x.norm(dim=1, keepdim=True)
+        x = x * enc.input_norm.norm.weight.view(1, -1, 1, 1) + enc.input_norm.norm.bias.view(1, -1, 1, 1)
+        return textbook_features(rest, x)
+
+    pixels = th.randint(0, 256, (3, *shape), dtype=th.uint8)
+    grad_out = th.randn(3, enc.features_dim, dtype=th.float64)
+    want, want_grads = outputs_and_grads(enc, lambda x: textbook(x.double() / 255), pixels, grad_out)
+    for images in (pixels, pixels.double() / 255):
+        got, got_grads = outputs_and_grads(enc, enc, images, grad_out)
+        th.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+        for name, grad in want_grads.items():
+            th.testing.assert_close(got_grads[name], grad, rtol=1e-9, atol=1e-10, msg=name)
+
+
+PAPER_ID = "vsimba/dmc-cartpole-swingup-v0"
+
+
+class Grayscale(gym.ObservationWrapper):
+    """Channel-first luminance frames: ``(1, H, W)``, or ``(3, H, W)`` with the luminance in every channel."""
+
+    def __init__(self, env: gym.Env, keep_channels: bool = False):
+        super().__init__(env)
+        _, height, width = env.observation_space.shape
+        self.keep_channels = keep_channels
+        self.observation_space = spaces.Box(0, 255, (3 if keep_channels else 1, height, width), np.uint8)
+
+    def observation(self, observation):
+        luminance = np.tensordot([0.299, 0.587, 0.114], observation.astype(np.float32), axes=1)[None]
+        gray = np.round(luminance).astype(np.uint8)
+        return np.repeat(gray, 3, axis=0) if self.keep_channels else gray
+
+
+class GrayAndColour(gym.ObservationWrapper):
+    """``{"rgb": the frame, "gray": its single-channel luminance}``."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.gray = Grayscale(env)
+        self.observation_space = spaces.Dict({"rgb": env.observation_space, "gray": self.gray.observation_space})
+
+    def observation(self, observation):
+        return {"rgb": observation, "gray": self.gray.observation(observation)}
+
+
+def paper_env(wrapper=None, frame_stack: int = 3, **wrapper_kwargs):
+    """The paper's cartpole at 32x32 pixels behind ``wrapper``, frame-stacked as make_vsimba_env stacks."""
+    from sb3_vsimba import VecPaddedFrameStack
+
+    def make():
+        env = gym.make(PAPER_ID, image_size=32)
+        return env if wrapper is None else wrapper(env, **wrapper_kwargs)
+
+    venv = make_vec_env(make, n_envs=1, seed=0)
+    return VecPaddedFrameStack(venv, frame_stack) if frame_stack > 1 else venv
+
+
+def rollout(venv, steps: int = 24) -> th.Tensor:
+    """Observations of random actions, as the model stores them."""
+    venv.action_space.seed(0)
+    observations = [venv.reset()]
+    for _ in range(steps):
+        observations.append(venv.step(np.array([venv.action_space.sample()]))[0])
+    return th.as_tensor(np.concatenate(observations))
+
+
+def test_a_paper_env_behind_a_grayscale_frame_stack_gets_a_seeing_normalisation():
+    """A paper id, single-channel frames stacked three times: three channels, but one per frame. "auto" takes the
+    normalisation that keeps brightness, whose features differ for frames that differ (the port's would be blind to
+    everything that does not move)."""
+    from sb3_vsimba.diagnostics import blind_pair_fraction
+    from sb3_vsimba.guards import still_frames
+
+    venv = paper_env(Grayscale)
+    model = vsimba(venv)
+    assert model.policy_kwargs["input_normalization"] == "frame"
+    assert "1-channel frames" in model._input_normalization_reason
+    frames = rollout(venv)
+    explicit = vsimba(venv, policy_kwargs=dict(input_normalization="channel")).policy.encoder
+    with th.no_grad():
+        for probe in (frames, still_frames(frames, 1)):
+            assert blind_pair_fraction(probe, model.policy.encoder(probe))[0] == 0.0
+        assert blind_pair_fraction(still_frames(frames, 1), explicit(still_frames(frames, 1)))[0] == 1.0
+
+
+def test_near_gray_colour_frames_of_a_paper_env_are_decided_again_before_the_first_update():
+    """Three channels per frame, but the luminance in each: the channel count looks like the paper's, the first
+    frames the model trains on do not. Before its first update the choice becomes "frame", in place (the same
+    parameters, so the optimiser keeps them), with a warning."""
+    model = vsimba(paper_env(Grayscale, keep_channels=True))
+    assert model.policy_kwargs["input_normalization"] == "channel"  # the frames have not been seen yet
+    weight = model.policy.encoder.input_norm.weight
+    with pytest.warns(UserWarning, match=r"'channel'.*maps the near-gray pixels of these frames \(100.0% .*'frame'"):
+        model.learn(22)
+    assert model._n_updates == 2
+    assert model.policy_kwargs["input_normalization"] == "frame"
+    assert isinstance(model.policy.encoder.input_norm, FrameLayerNorm)
+    assert model.policy.encoder.input_norm.weight is weight
+    assert any(p is weight for group in model.critic.optimizer.param_groups for p in group["params"])
+
+
+def test_auto_decides_per_image_key():
+    """A colour key and a single-channel key of one paper env: the port's normalisation where the frames are colour,
+    the brightness-keeping one where they are not; saved and loaded as a dict of one per key."""
+    venv = paper_env(GrayAndColour, frame_stack=1)
+    model = VSimbaSAC("MultiInputPolicy", venv, buffer_size=100, n_steps=1, seed=0)
+    assert model.policy_kwargs["input_normalization"] == {"gray": "frame", "rgb": "channel"}
+    encoders = model.policy.encoder.encoders
+    assert isinstance(encoders["rgb"].input_norm, ChannelLayerNorm)
+    assert isinstance(encoders["gray"].input_norm, FrameLayerNorm)
+
+
+def test_a_model_moved_to_a_single_channel_env_decides_again(tmp_path):
+    """Trained on a paper env (colour, one frame: the port's "channel"), then loaded onto a user's single-channel
+    camera stacked three times (the same observation space): the saved choice would be blind there, so it is
+    decided again, with a warning; the loaded weights are the saved ones. set_env does the same in place."""
+    from sb3_vsimba import VecPaddedFrameStack
+
+    trained = vsimba(paper_env(frame_stack=1))
+    assert trained.policy_kwargs["input_normalization"] == "channel"
+    trained.learn(22)
+    trained.save(tmp_path / "paper")
+
+    def mono():
+        return VecPaddedFrameStack(DummyVecEnv([lambda: GraySquareEnv(1, action_dim=1)]), 3)
+
+    with pytest.warns(UserWarning, match="decided again for this env, 'frame'"):
+        loaded = VSimbaSAC.load(tmp_path / "paper", env=mono())
+    assert loaded.policy_kwargs["input_normalization"] == "frame"
+    assert isinstance(loaded.policy.encoder.input_norm, FrameLayerNorm)
+    for (name, saved), got in zip(
+        trained.policy.state_dict().items(), loaded.policy.state_dict().values(), strict=True
+    ):
+        th.testing.assert_close(got, saved, msg=name)
+    assert max_feature_difference(loaded.policy.encoder, square_frames(3)) > 0.1
+    weight = trained.policy.encoder.input_norm.weight
+    with pytest.warns(UserWarning, match="decided again"):
+        trained.set_env(mono())
+    assert isinstance(trained.policy.encoder.input_norm, FrameLayerNorm)
+    assert trained.policy.encoder.input_norm.weight is weight
+
+
+def test_a_named_choice_is_kept_on_another_env(tmp_path):
+    """A normalisation the user named stays, even where it is blind (an ablation may want it): the blindness check
+    says so before the first update."""
+    model = vsimba(DummyVecEnv([lambda: GraySquareEnv(3)]), policy_kwargs=dict(input_normalization="channel"))
+    model.save(tmp_path / "named")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = VSimbaSAC.load(tmp_path / "named", env=DummyVecEnv([lambda: GraySquareEnv(3)]))
+    assert loaded.policy_kwargs["input_normalization"] == "channel" and loaded._input_normalization_reason is None
+    with pytest.warns(UserWarning, match="input normalisation 'channel'"):
+        loaded.learn(22)

@@ -204,6 +204,36 @@ def test_make_vsimba_env_gets_no_second_scaling():
     venv.close()
 
 
+def test_without_time_limit_bootstrapping_the_scalers_return_restarts_at_time_limits():
+    """With ``handle_timeout_termination=False`` the TD target stops at time limits, so the algorithm's G restarts
+    there too: the horizon it measures is the critic's. Bitwise VecReturnScaling's paper default, which restarts G at
+    every episode end (the reference, as above)."""
+    no_bootstrap = dict(replay_buffer_kwargs=dict(handle_timeout_termination=False))
+    by_algorithm = make_model(raw_env(), **no_bootstrap).learn(90)
+    assert not by_algorithm.replay_buffer.handle_timeout_termination
+    assert by_algorithm.reward_scaler.restart_on_truncation
+    by_wrapper = make_model(VecReturnScaling(raw_env(), gamma=GAMMA), **no_bootstrap).learn(90)
+    scaler, wrapper = by_algorithm.reward_scaler, by_wrapper.get_vec_normalize_env()
+    assert scaler.ret_rms.count == wrapper.ret_rms.count > 80
+    assert scaler.ret_rms.var == wrapper.ret_rms.var and scaler.ret_rms.abs_max == wrapper.ret_rms.abs_max
+    np.testing.assert_array_equal(scaler.returns, wrapper.returns)
+    assert_equal_parameters(by_algorithm, by_wrapper)
+    # Bootstrapping through time limits (the default) carries G through them instead: other statistics.
+    carried = make_model(raw_env()).learn(90).reward_scaler
+    assert not carried.restart_on_truncation and carried.ret_rms.var != scaler.ret_rms.var
+
+
+def test_a_return_carried_through_time_limits_is_refused_where_the_td_target_stops_at_them():
+    carrying = VecReturnScaling(raw_env(), gamma=GAMMA, restart_on_truncation=False)
+    with pytest.raises(InvalidValueError, match=r"restart_on_truncation=False\) carries .* handle_timeout_termination"):
+        make_model(carrying, replay_buffer_kwargs=dict(handle_timeout_termination=False))
+    make_model(carrying)  # bootstrapping through time limits: the return the wrapper measures is the critic's
+    # With reward_scaling=True the algorithm's scaler replaces the wrapper's at sampling: nothing to refuse.
+    assert make_model(
+        carrying, reward_scaling=True, **dict(replay_buffer_kwargs=dict(handle_timeout_termination=False))
+    ).reward_scaler.restart_on_truncation
+
+
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_auto_on_a_raw_env_trains_bitwise_as_the_env_wrapped_in_vec_return_scaling(n_envs):
     """The independent reference is the package's VecReturnScaling wrapper (tested against the recipe's formula in

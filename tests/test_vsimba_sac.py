@@ -338,3 +338,49 @@ def test_comparison_policies_are_aliases():
     for name, cls in (("DrQv2Policy", DrQv2Policy), ("ImpalaPolicy", ImpalaPolicy)):
         model = VSimbaSAC(name, RandomImageEnv(), buffer_size=10)
         assert type(model.policy) is cls
+
+
+def paper_cartpole_hash(steps: int = 120) -> str:
+    """sha256 of every parameter (the policy's state dict, then the log-temperature) after a short run on the paper's
+    pipeline (``make_vsimba_env``, the package's defaults but a small buffer and batch)."""
+    import hashlib
+
+    from sb3_vsimba import make_vsimba_env
+
+    venv, gamma = make_vsimba_env("vsimba/dmc-cartpole-swingup-v0", seed=0)
+    model = VSimbaSAC("CnnPolicy", venv, gamma=gamma, learning_starts=100, batch_size=16, buffer_size=1000, seed=0)
+    model.learn(steps)
+    venv.close()
+    digest = hashlib.sha256()
+    for tensor in model.policy.state_dict().values():
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    digest.update(model.log_ent_coef.detach().cpu().numpy().tobytes())
+    return digest.hexdigest()
+
+
+#: ``paper_cartpole_hash()`` at the commit before the run-time guards moved out of ``VSimbaSAC`` and the blindness
+#: check left the gradient steps (da0a457), with the torch build and CPU kernels it was measured on.
+PAPER_HASH = "e5569016f60b4cb31796ad2245e0a9f2464d3ccc1e0d29782b7eacad32bc3543"
+PAPER_HASH_PLATFORM = ("2.13.0+cpu", "AVX512")
+
+
+def test_the_paper_path_trains_bitwise_as_before_the_guards_moved(one_torch_thread):
+    """The paper's pipeline computes what it computed before: ``"auto"`` still picks the port's channel LayerNorm
+    there, and the blindness check (which samples the replay buffer and runs the encoder before the first update)
+    leaves every random number generator and parameter as it was. The recorded hash holds for the build and CPU
+    kernels it was recorded with (floating-point results differ between kernels)."""
+    platform = (th.__version__, th.backends.cpu.get_cpu_capability())
+    if platform != PAPER_HASH_PLATFORM:
+        pytest.skip(f"the recorded hash is for torch {PAPER_HASH_PLATFORM}, this is {platform}")
+    assert paper_cartpole_hash() == PAPER_HASH
+
+
+def test_the_blindness_check_changes_no_training_result(one_torch_thread, monkeypatch):
+    """On any platform: the same paper run with the guards' pre-update check switched off gives bitwise the same
+    parameters, so the check draws no random numbers and changes nothing (the reference the recorded hash cannot
+    give elsewhere)."""
+    from sb3_vsimba.guards import VSimbaGuards
+
+    with_check = paper_cartpole_hash()
+    monkeypatch.setattr(VSimbaGuards, "before_train", lambda self: None)
+    assert paper_cartpole_hash() == with_check

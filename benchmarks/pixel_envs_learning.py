@@ -21,9 +21,13 @@ learning rate's.
 
     python benchmarks/pixel_envs_learning.py --steps 3000 --jobs 2 --out benchmarks/results/pixel_envs_learning.csv
     python benchmarks/pixel_envs_learning.py --table benchmarks/results/pixel_envs_learning*.csv
+    python benchmarks/pixel_envs_learning.py --features
 
 Each run is one process with one torch thread (``--jobs`` at once). ``--table`` prints the table of earlier runs'
-CSVs (several seeds: mean, standard deviation and count) without training.
+CSVs (several seeds: mean, standard deviation and count) without training. ``--features`` trains nothing either: it
+prints what each input normalisation keeps, as the encoder's feature difference between two frames that differ in
+one property only (the root-mean-square difference over the features' root mean square, at initialisation, mean
+over five seeds; 0 means the encoder cannot tell the two frames apart).
 """
 
 from __future__ import annotations
@@ -139,6 +143,57 @@ def run_one(env_name: str, agent: str, steps: int, seed: int) -> dict:
     }
 
 
+#: The pairs of ``(C, 40, 40)`` frames of ``--features``: an 8x8 square on a gray floor (level 60) with a static
+#: lighter patch (level 150; with two levels only, any two frames would be affine images of each other, which the
+#: whole-frame LayerNorm ignores by design), each pair differing in one property: ``(channels, square colour,
+#: square position, gain of the whole frame)``.
+FEATURE_PAIRS = {
+    "position (gray)": ((3, (230,) * 3, (4, 4), 1.0), (3, (230,) * 3, (24, 20), 1.0)),
+    "brightness (gray)": ((3, (120,) * 3, (16, 16), 1.0), (3, (240,) * 3, (16, 16), 1.0)),
+    "colour (red, blue)": ((3, (200, 0, 0), (16, 16), 1.0), (3, (0, 0, 200), (16, 16), 1.0)),
+    "exposure (whole frame x 0.5)": ((3, (200, 0, 0), (16, 16), 1.0), (3, (200, 0, 0), (16, 16), 0.5)),
+    "position (single channel)": ((1, (230,), (4, 4), 1.0), (1, (230,), (24, 20), 1.0)),
+    "position, moving (3 stacked single-channel frames)": ((-3, (230,), (4, 4), 1.0), (-3, (230,), (24, 20), 1.0)),
+}
+
+
+def pair_frame(channels: int, colour: tuple[int, ...], at: tuple[int, int], gain: float) -> np.ndarray:
+    """One frame of :data:`FEATURE_PAIRS`; ``channels < 0``: ``-channels`` single-channel frames, the square 2
+    pixels further down and right in each."""
+    if channels < 0:
+        return np.concatenate([pair_frame(1, colour, (at[0] + 2 * k, at[1] + 2 * k), gain) for k in range(-channels)])
+    image = np.full((channels, SIZE, SIZE), 60.0)
+    image[:, -6:, -6:] = 150.0
+    image[:, at[0] : at[0] + SQUARE, at[1] : at[1] + SQUARE] = np.array(colour, dtype=float)[:, None, None]
+    return np.round(gain * image).astype(np.uint8)
+
+
+def feature_differences(modes: tuple[str, ...] = ("channel", "shift", "frame", "shift-l2"), seeds: int = 5) -> None:
+    """Print ``--features``' table: the relative feature difference of each pair of :data:`FEATURE_PAIRS` for each
+    input normalisation."""
+    import torch as th
+
+    from sb3_vsimba.torch_layers import VSimbaEncoder
+
+    th.set_num_threads(1)
+    print("| what differs | " + " | ".join(f"`{m!r}`" for m in modes) + " |")
+    print("|---|" + "---|" * len(modes))
+    for name, pair in FEATURE_PAIRS.items():
+        frames = th.as_tensor(np.stack([pair_frame(*frame) for frame in pair]))
+        space = gym.spaces.Box(0, 255, tuple(frames.shape[1:]), np.uint8)
+        cells = []
+        for mode in modes:
+            values = []
+            for seed in range(seeds):
+                th.manual_seed(seed)
+                with th.no_grad():
+                    features = VSimbaEncoder(space, input_normalization=mode)(frames).double()
+                rms = features.square().mean().sqrt().clamp_min(1e-12)
+                values.append(float((features[0] - features[1]).square().mean().sqrt() / rms))
+            cells.append(f"{np.mean(values):.2g}")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
 def random_return(env_name: str, seed: int, episodes: int = 10) -> float:
     """Mean return of uniformly random actions."""
     env = make_env(env_name, seed + 1000)
@@ -164,8 +219,14 @@ def main() -> None:
     parser.add_argument(
         "--table", nargs="+", metavar="CSV", help="print the table of earlier runs' CSVs, train nothing"
     )
+    parser.add_argument(
+        "--features", action="store_true", help="print what each input normalisation keeps, train nothing"
+    )
     parser.add_argument("--one", nargs=3, metavar=("ENV", "AGENT", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.features:
+        feature_differences()
+        return
     if args.one:
         row = run_one(args.one[0], args.one[1], args.steps, int(args.one[2]))
         print("RESULT", ",".join(f"{k}={v}" for k, v in row.items()), flush=True)

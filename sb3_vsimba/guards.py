@@ -137,7 +137,8 @@ class InputNormalizationChoice:
     says why (``None`` for a choice the user named). A model keeps its choice on another env (``set_env``, ``load``):
     its weights were trained through it. Where that choice, made by ``"auto"``, would be blind there (a per-pixel
     LayerNorm on single-channel or near-gray frames), it is decided again, switched in place (the two choices share
-    their parameters) and a warning says so; a blind choice the user named is kept, with a warning.
+    their parameters) and a warning says so. A choice the user named is kept: :class:`BlindnessCheck` warns where it
+    cannot see.
 
     :param model: the algorithm
     """
@@ -270,8 +271,8 @@ class InputNormalizationChoice:
 
 def _probe_observations(model: SAC) -> th.Tensor | dict[str, th.Tensor] | None:
     """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
-    or ``None`` while it holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS`. NumPy's global RNG, which the buffers sample from, is left as it was, so
-    training draws the same batches with and without the check."""
+    or ``None`` while it holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS`. NumPy's global RNG, which the buffers
+    sample from, is left as it was, so training draws the same batches with and without the check."""
     buffer = model.replay_buffer
     if buffer is None or buffer.size() * buffer.n_envs < BLINDNESS_MIN_TRANSITIONS:
         return None

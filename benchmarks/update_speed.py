@@ -1,7 +1,7 @@
 """
 The time of one batch-256 gradient step of V-Simba beside DrQ-v2, SB3's SAC and a bare PyTorch loop.
 
-Four updates on ``(9, 84, 84)`` uint8 frame stacks with 6-d actions, in one process:
+Six updates on ``(9, 84, 84)`` uint8 frame stacks with 6-d actions, in one process:
 
 - (a) ``VSimbaSAC("CnnPolicy")``: ``model.train(1, 256)`` on a filled ``FrameStackReplayBuffer`` (sampling, random
   shift, actor, temperature, critic + encoder, target update, logging: everything one step of ``learn()`` updates);
@@ -9,7 +9,10 @@ Four updates on ``(9, 84, 84)`` uint8 frame stacks with 6-d actions, in one proc
 - (c) SB3's stock ``SAC("CnnPolicy")`` (NatureCNN actor and twin critics with their own encoders, a target
   encoder, SB3's ``ReplayBuffer``, no augmentation);
 - (d) the V-Simba networks and losses of (a) as a bare PyTorch loop: no SB3 class, the batch drawn by
-  ``index_select`` from tensors in memory, the reference for the cost of the SB3 integration.
+  ``index_select`` from tensors in memory, the reference for the cost of the SB3 integration;
+- (e) (a) with ``compile=True`` (the networks compiled, the step around them eager) and (f) (a) with
+  ``compile="update"`` (the whole gradient step one compiled function, on CUDA a CUDA graph). The graphs are compiled
+  during ``--warmup`` (minutes on a CPU).
 
 The variants are timed in turn, ``--steps`` gradient steps each per repetition, ``--repeats`` times, so that load
 from other processes hits all of them alike; the table gives the median step time of each and the ratios of (a) to
@@ -17,8 +20,9 @@ the others. On CUDA each step ends with a synchronisation (``train()`` has one f
 timer add one), so the times are device times.
 
     nice -n 5 python benchmarks/update_speed.py [--device cpu] [--threads 1] [--repeats 7] [--steps 2]
-        [--variants abcd] [--compile] [--storage-device cuda]
+        [--variants abcdef] [--compile] [--storage-device cuda]
     python benchmarks/update_speed.py --profile a     # torch.profiler table of (a), the top operators
+    python benchmarks/update_speed.py --dispatches --variants aef   # calls per gradient step (see dispatches())
 """
 
 from __future__ import annotations
@@ -53,7 +57,11 @@ NAMES = {
     "b": "VSimbaSAC DrQv2Policy",
     "c": "SB3 SAC CnnPolicy",
     "d": "V-Simba, bare PyTorch loop",
+    "e": "VSimbaSAC CnnPolicy, compile=True",
+    "f": 'VSimbaSAC CnnPolicy, compile="update"',
 }
+#: Profiler events that are a call of a compiled region: a compiled frame's (forward) graph, a backward graph.
+REGION_EVENTS = ("Torch-Compiled Region", "CompiledFunction")
 
 
 class RandomFrames(gym.Env):
@@ -202,12 +210,13 @@ def build(
     # FrameStackReplayBuffer's frames on the GPU: batches are gathered there, no host-to-device copy of pixels.
     buffer = {"replay_buffer_kwargs": {"storage_device": storage_device}} if storage_device else {}
     updates: dict[str, Callable[[], None]] = {}
+    # The paper's envs' input normalisation (this synthetic env would get "frame": docs/recipe.md, Encoder).
+    paper = {"policy_kwargs": {"input_normalization": "channel"}}
+    compiled = {"a": compile_a, "e": True, "f": "update"}
     for key in variants:
-        if key == "a":
-            # The paper's envs' input normalisation (this synthetic env would get "frame": docs/recipe.md, Encoder).
-            paper = {"policy_kwargs": {"input_normalization": "channel"}}
+        if key in compiled:
             _, updates[key] = sb3_update(
-                VSimbaSAC, "CnnPolicy", fill, device, seed, compile=compile_a, **buffer, **paper
+                VSimbaSAC, "CnnPolicy", fill, device, seed, compile=compiled[key], **buffer, **paper
             )
         elif key == "b":
             _, updates[key] = sb3_update(VSimbaSAC, DrQv2Policy, fill, device, seed, **buffer)
@@ -243,6 +252,55 @@ def profile(update: Callable[[], None], device: th.device, steps: int, rows: int
     print(prof.key_averages().table(sort_by=sort_by, row_limit=rows))
 
 
+def dispatches(update: Callable[[], None], device: th.device, steps: int) -> dict[str, float]:
+    """What one call of ``update`` dispatches, as ``torch.profiler`` records it, averaged over ``steps`` calls:
+
+    - ``regions``: calls of compiled regions, forward and backward graphs counted apart (inductor's
+      ``Torch-Compiled Region`` events and AOTAutograd's ``CompiledFunction`` / ``CompiledFunctionBackward`` not inside
+      another region);
+    - ``aten_outside``: top-level aten calls outside the regions: ``aten::`` events that no other ``aten::`` event or
+      region encloses (the backward's included: autograd nodes, not aten calls, enclose them);
+    - ``aten_all_outside``: every aten call outside the regions, nested ones included;
+    - on CUDA, ``launches`` (kernel launches, graph launches and copies the host issues: ``cudaLaunchKernel``,
+      ``cuLaunchKernel``, ``cudaGraphLaunch``, ``cudaMemcpyAsync``, ``cudaMemsetAsync`` and their variants) and
+      ``kernels`` (kernels the device ran).
+
+    :param update: one gradient step (warmed up: compiled already)
+    :param device: where it runs
+    :param steps: calls profiled
+    :return: the counts per call
+    """
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with torch_profile(activities=activities) as prof:
+        for _ in range(steps):
+            timed(update, device)
+    counts = dict.fromkeys(("regions", "aten_outside", "aten_all_outside"), 0.0)
+    if device.type == "cuda":
+        counts.update(launches=0.0, kernels=0.0)
+    launch_calls = ("cudaLaunchKernel", "cuLaunchKernel", "cudaGraphLaunch", "cudaMemcpyAsync", "cudaMemsetAsync")
+    for event in prof.events():
+        if event.device_type == th.autograd.DeviceType.CUDA:
+            counts["kernels"] += 1
+            continue
+        ancestors = []
+        parent = event.cpu_parent
+        while parent is not None:
+            ancestors.append(parent.name)
+            parent = parent.cpu_parent
+        in_region = any(name.startswith(REGION_EVENTS) for name in ancestors)
+        if event.name.startswith(REGION_EVENTS) and not in_region:
+            counts["regions"] += 1
+        elif event.name.startswith("aten::") and not in_region:
+            counts["aten_all_outside"] += 1
+            counts["aten_outside"] += not any(name.startswith("aten::") for name in ancestors)
+        elif device.type == "cuda" and event.name.startswith(launch_calls):
+            counts["launches"] += 1
+    return {key: value / steps for key, value in counts.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -251,10 +309,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed gradient steps per variant per round")
     parser.add_argument("--warmup", type=int, default=2, help="untimed gradient steps per variant first")
     parser.add_argument("--fill", type=int, default=1000, help="transitions in each replay buffer")
-    parser.add_argument("--variants", default="abcd", help="which of a, b, c, d to run (e.g. 'ad')")
+    parser.add_argument("--variants", default="abcd", help="which of a, b, c, d, e, f to run (e.g. 'aef')")
     parser.add_argument("--compile", action="store_true", help="(a) with VSimbaSAC(..., compile=True)")
     parser.add_argument("--storage-device", help="FrameStackReplayBuffer storage_device of (a) and (b), e.g. cuda")
     parser.add_argument("--profile", metavar="VARIANT", help="print the torch.profiler table of one variant")
+    parser.add_argument("--dispatches", action="store_true", help="print the calls per gradient step of each variant")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     device = th.device(args.device)
@@ -270,6 +329,16 @@ def main() -> None:
     for update in updates.values():
         for _ in range(args.warmup):
             timed(update, device)
+    if args.dispatches:
+        print("| variant | update | compiled-region calls | top-level aten calls outside | all aten calls outside |")
+        print("|---|---|---|---|---|")
+        for key, update in updates.items():
+            counts = dispatches(update, device, args.steps)
+            print(
+                f"| ({key}) | {NAMES[key]} | {counts['regions']:.0f} | {counts['aten_outside']:.0f} "
+                f"| {counts['aten_all_outside']:.0f} |"
+            )
+        return
     times: dict[str, list[tuple[float, float]]] = {key: [] for key in updates}
     for _ in range(args.repeats):
         for key, update in updates.items():

@@ -194,11 +194,11 @@ class CapturedUpdate:
         self._step = th.compile(self._gradient_step, **COMPILE_KWARGS)
         self._static: tuple[ReplayBufferSamples, _Draws] | None = None
         self._lrs: list[list[th.Tensor]] = []
-        self._graph: th.cuda.CUDAGraph | None = None
-        self._graph_output: th.Tensor | None = None
-        self._graph_inputs: list[int] = []
+        self._graphs: dict[tuple[Any, ...], tuple[th.cuda.CUDAGraph, th.Tensor]] = {}
+        self._graph_addresses: list[int] = []
+        self._graph_pool: Any = None
+        self._runs: dict[tuple[Any, ...], int] = {}
         self._graph_failed = False
-        self._calls = 0
 
     # ------------------------------------------------------------------------------------------- inputs
 
@@ -269,8 +269,8 @@ class CapturedUpdate:
         """The batch in the static input buffers, and this step's random numbers drawn into theirs, by the calls and
         in the order of the eager step (:func:`~sb3_vsimba.augmentations.random_shift` for the observations, then
         the next observations, per image key; the actor's noise; the target's)."""
-        if self._static is None:
-            self._static = self._allocate(data)
+        if self._static is None or [t.shape for t in _flatten(self._static[0])] != [t.shape for t in _flatten(data)]:
+            self._static = self._allocate(data)  # another batch size compiles (and records) its own step, once
         batch, draws = self._static
         for static, value in zip(_flatten(batch), _flatten(data), strict=True):
             if value.data_ptr() != static.data_ptr():  # the buffer may have gathered the frames into it already
@@ -298,7 +298,8 @@ class CapturedUpdate:
             size = (data.actions.shape[0], 2)
             return {k: th.empty(size, dtype=th.long, device=self._device) for k, v in images.items() if v.dim() == 4}
 
-        noise = th.empty_like(data.actions, dtype=th.float32)
+        # The eager step draws its noise like the actor's means: in the actor's dtype.
+        noise = th.empty_like(data.actions, dtype=next(self.model.actor.parameters()).dtype)
         draws = _Draws(shifts(data.observations), shifts(data.next_observations), noise, th.empty_like(noise))
         return batch, draws
 
@@ -340,55 +341,52 @@ class CapturedUpdate:
         if not self._lrs:
             self.set_learning_rates()
         batch, draws = self._load(data)
-        args = self._arguments(batch, draws, update_target)
-        self._calls += 1
-        if self.use_graph and not self._graph_failed and self._calls > CUDA_GRAPH_WARMUP:
+        states = self._group_states()
+        args = (self._params, self.model.log_ent_coef, states, self._configs(), batch, draws, self._lrs, update_target)
+        if self.use_graph and not self._graph_failed:
             return self._replay(args)
         with th.no_grad():
             return self._step(*args)
 
-    def _arguments(self, batch: ReplayBufferSamples, draws: _Draws, update_target: bool) -> tuple[Any, ...]:
-        model = self.model
-        return (
-            self._params,
-            model.log_ent_coef,
-            self._group_states(),
-            self._configs(),
-            batch,
-            draws,
-            self._lrs,
-            update_target,
-        )
-
     def _replay(self, args: tuple[Any, ...]) -> th.Tensor:
-        """The CUDA path: record the compiled step once as a CUDA graph over the static tensors, then replay it; a
-        new recording when an optimiser's state tensors were replaced (their addresses are in the graph)."""
-        inputs = [t.data_ptr() for t in _flatten(args[:3])] + [bool(args[-1])]
-        if self._graph is None or inputs != self._graph_inputs:
+        """The CUDA path: after ``CUDA_GRAPH_WARMUP`` compiled runs of a variant of the step (the hyperparameters and
+        whether the target is updated), record it as a CUDA graph over the static tensors and replay it from then
+        on. New static buffers or optimiser state tensors (``optimizer.load_state_dict``) are at other addresses
+        than the graphs read: the graphs are then recorded again."""
+        addresses = [t.data_ptr() for t in _flatten(args)]
+        if addresses != self._graph_addresses:
+            self._graphs.clear()
+            self._graph_addresses = addresses
+        variant = (args[3], args[-1])
+        if variant not in self._graphs:
+            self._runs[variant] = self._runs.get(variant, 0) + 1
+            if self._runs[variant] <= CUDA_GRAPH_WARMUP:
+                with th.no_grad():
+                    return self._step(*args)
             try:
-                self._record(args)
+                self._graphs[variant] = self._record(args)
             except Exception as error:  # capture fails in several ways where an op cannot be recorded
-                self._graph, self._graph_failed = None, True
+                self._graph_failed = True
                 warnings.warn(
                     f"VSimbaSAC(compile='update'): the gradient step could not be recorded as a CUDA graph "
                     f"({type(error).__name__}: {(str(error).splitlines() or [''])[0]}); it runs compiled without one.",
-                    stacklevel=3,
+                    stacklevel=4,
                 )
                 with th.no_grad():
                     return self._step(*args)
-            self._graph_inputs = inputs
-        assert self._graph is not None and self._graph_output is not None
-        self._graph.replay()
-        return self._graph_output.clone()
+        graph, output = self._graphs[variant]
+        graph.replay()
+        return output.clone()
 
-    def _record(self, args: tuple[Any, ...]) -> None:
-        stream = th.cuda.Stream(self._device)
-        stream.wait_stream(th.cuda.current_stream(self._device))
+    def _record(self, args: tuple[Any, ...]) -> tuple[th.cuda.CUDAGraph, th.Tensor]:
+        """Record the compiled step as a CUDA graph (nothing runs yet); the graphs share one memory pool, as they
+        never run at the same time."""
+        if self._graph_pool is None:
+            self._graph_pool = th.cuda.graph_pool_handle()
         graph = th.cuda.CUDAGraph()
-        with th.cuda.stream(stream), th.no_grad(), th.cuda.graph(graph, stream=stream):
-            self._graph_output = self._step(*args)
-        th.cuda.current_stream(self._device).wait_stream(stream)
-        self._graph = graph
+        with th.no_grad(), th.cuda.graph(graph, pool=self._graph_pool):
+            output = self._step(*args)
+        return graph, output
 
     # ------------------------------------------------------------------------------------------- the step
 

@@ -1,0 +1,458 @@
+"""``VSimbaSAC(compile="update")`` (sb3_vsimba.compiled_update) against the eager update it replaces.
+
+Most tests run the captured step without the compiler (:func:`uncompiled`: the same ``torch.func`` gradients, the
+same functional Adam on the optimisers' states, the same static buffers and random draws), which takes seconds; one
+test traces it with ``torch.compile`` on the ``aot_eager`` backend (dynamo and AOTAutograd: one graph, no recompile),
+and a slow one compiles it with inductor, as users run it, for the dispatch counts and the 50-update comparison.
+The reference is always the eager ``VSimbaSAC.train`` on the same seed: both draw the same random numbers in the same
+order, so they differ by float rounding only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import importlib.util
+import math
+import warnings
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from helpers import RandomImageEnv, record_transitions
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+from torch.profiler import ProfilerActivity, profile
+
+from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.buffers import FrameStackReplayBuffer
+from sb3_vsimba.compiled_update import CapturedUpdate, shift_images, squashed_gaussian
+from sb3_vsimba.errors import InvalidValueError
+
+REPO = Path(__file__).resolve().parents[1]
+#: Small heads for the V-Simba policies (the encoder keeps its paper's layers).
+SMALL = dict(actor_hidden_dim=16, critic_hidden_dim=32, action_embed_dim=8)
+#: Small DrQ-v2 / IMPALA predictors.
+SMALL_BASELINE = dict(trunk_dim=8, hidden_dim=16)
+#: Frames of 16 pixels a side: the V-Simba encoder takes 15 at least.
+FRAME = (3, 16, 16)
+LEARNING_STARTS = 20
+#: torch.compile's own switch for the backend of every graph: dynamo and AOTAutograd without inductor's code generation.
+AOT_EAGER = ">=0:aot_eager"
+
+
+@pytest.fixture(autouse=True)
+def one_thread(one_torch_thread):
+    """One intra-op thread: the same reduction order in both runs, and no contention on a busy machine."""
+
+
+@contextlib.contextmanager
+def uncompiled() -> Iterator[None]:
+    """``compile="update"`` without the compiler: ``torch.compile`` is the identity and the captured step runs as
+    Python, with ``torch.compiler.is_compiling()`` true inside it as when it is traced (the encoder takes the path the
+    compiler sees, the capturable Adam skips its eager-only device check)."""
+    original = CapturedUpdate._gradient_step
+
+    def step(self: CapturedUpdate, *args: Any) -> th.Tensor:
+        with pytest.MonkeyPatch.context() as inside:
+            inside.setattr(th.compiler, "is_compiling", lambda: True)
+            return original(self, *args)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(th, "compile", lambda model=None, **kwargs: model)
+        patch.setattr(CapturedUpdate, "_gradient_step", step)
+        yield
+
+
+def tiny(compile: bool | str = False, policy: Any = "CnnPolicy", env: Any = None, **kwargs: Any) -> VSimbaSAC:
+    """A small model on 16x16 frames whose learn() starts updating after ``LEARNING_STARTS`` steps."""
+    policy_kwargs = dict(SMALL if policy in ("CnnPolicy", "MlpPolicy", "MultiInputPolicy") else SMALL_BASELINE)
+    policy_kwargs.update(kwargs.pop("policy_kwargs", {}))
+    settings = dict(buffer_size=200, learning_starts=LEARNING_STARTS, batch_size=8, seed=0)
+    settings.update(kwargs)
+    env = RandomImageEnv(shape=FRAME) if env is None else env() if callable(env) else env
+    return VSimbaSAC(policy, env, compile=compile, policy_kwargs=policy_kwargs, **settings)
+
+
+def stacked_env(episode_length: int = 20) -> VecFrameStack:
+    """Three stacked 16x16 frames: VSimbaSAC stores them in a FrameStackReplayBuffer."""
+    return VecFrameStack(DummyVecEnv([lambda: RandomImageEnv(FRAME, episode_length=episode_length)]), 3, "first")
+
+
+def logged(model: VSimbaSAC) -> dict[str, float]:
+    """The update's logged values (the blindness check logs on its own schedule, the same in both modes)."""
+    return {k: v for k, v in model.logger.name_to_value.items() if k.startswith("train/") and "blind" not in k}
+
+
+def assert_mostly_close(pairs: list[tuple[th.Tensor, th.Tensor]], atol: float, bound: float, what: str) -> None:
+    """Over all ``(got, want)`` pairs: all but 0.1% of the elements within ``atol`` (float rounding), and every one
+    within ``bound``.
+
+    Why two tolerances: Adam divides each gradient element by its running RMS, so an element whose gradient is
+    nearly 0, and so mostly rounding error, still moves by up to about ``lr`` per step, in a direction the rounding
+    decides. Two runs that differ by rounding differ there by a fraction of ``lr`` per step; everywhere else they
+    agree to rounding.
+    """
+    diff = th.cat([(got.double() - want.double()).abs().flatten() for got, want in pairs])
+    assert diff.max() <= bound, f"{what}: {diff.max():.3g} > {bound:.3g}"
+    assert th.quantile(diff, 0.999) <= atol, f"{what}: {th.quantile(diff, 0.999):.3g} > {atol:.3g} (99.9%)"
+
+
+def assert_same_training(
+    eager: VSimbaSAC, captured: VSimbaSAC, atol: float = 2e-6, log_rel: float | None = 1e-4
+) -> None:
+    """Parameters with the temperature, and each optimiser's moments (relative to each tensor's largest), agree
+    as :func:`assert_mostly_close` says; the same state entries and step counts; the logged values within
+    ``log_rel`` (``None``: not compared)."""
+    assert captured._n_updates == eager._n_updates > 0
+    lr = max(group["lr"] for group in eager.critic.optimizer.param_groups)
+    want, got = eager.get_parameters(), captured.get_parameters()
+    assert want.keys() == got.keys()
+    pairs = [(got["policy"][key], want["policy"][key]) for key in want["policy"]]
+    if eager.log_ent_coef is not None:
+        pairs.append((captured.log_ent_coef, eager.log_ent_coef))
+    assert_mostly_close(pairs, atol, max(atol, eager._n_updates * lr / 5), "parameters")
+    for name in ("actor.optimizer", "critic.optimizer", "ent_coef_optimizer"):
+        if name not in want:
+            continue
+        want_state, got_state = want[name]["state"], got[name]["state"]
+        assert got_state.keys() == want_state.keys(), name
+        moments = []
+        for index, state in want_state.items():
+            assert got_state[index].keys() == state.keys()
+            assert got_state[index]["step"].device == state["step"].device
+            assert th.equal(got_state[index]["step"], state["step"])
+            for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+                if key in state:
+                    scale = state[key].abs().max().clamp_min(1e-30)
+                    moments.append((got_state[index][key] / scale, state[key] / scale))
+        # Looser: a moment of an element whose gradient is mostly rounding error is itself mostly rounding error.
+        assert_mostly_close(moments, 1e-2, 1.0, f"{name} moments")
+    if log_rel is not None:
+        want_logs, got_logs = logged(eager), logged(captured)
+        assert got_logs.keys() == want_logs.keys()
+        assert got_logs == pytest.approx(want_logs, rel=log_rel, abs=log_rel / 10)
+
+
+def train_both(make: Callable[[bool | str], VSimbaSAC], steps: int) -> tuple[VSimbaSAC, VSimbaSAC]:
+    eager = make(False)
+    eager.learn(LEARNING_STARTS + steps)
+    with uncompiled():
+        captured = make("update")
+        assert isinstance(captured._captured, CapturedUpdate)
+        captured.learn(LEARNING_STARTS + steps)
+    return eager, captured
+
+
+# --- the pieces written out ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(5, 9, 16, 16), (3, 3, 15, 17)])
+def test_shift_images_is_random_shift(shape):
+    images = th.randint(0, 256, shape, dtype=th.uint8)
+    th.manual_seed(3)
+    want = random_shift(images, 4)
+    th.manual_seed(3)
+    shifts = th.empty(shape[0], 2, dtype=th.long).random_(0, 9)  # the captured step's draw
+    assert th.equal(shift_images(images, shifts - 4), want)
+
+
+def test_squashed_gaussian_is_the_actor_sampling():
+    model = tiny()
+    features = 3 * th.randn(64, model.policy.encoder.features_dim)
+    th.manual_seed(1)
+    want_actions, want_log_prob = model.actor.action_log_prob_from_features(features)
+    th.manual_seed(1)
+    mean, log_std = model.actor.dist_params(features)
+    noise = th.empty_like(mean).normal_()
+    actions, log_prob = squashed_gaussian(mean, log_std, noise, model.actor.action_dist.epsilon)
+    assert th.equal(actions, want_actions) and th.equal(log_prob, want_log_prob)
+
+
+# --- the captured step computes the eager step ---------------------------------------------------------------------
+
+#: Configurations of the algorithm (the policies are the compile column of tests/test_config_matrix.py).
+CONFIGS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "mse critic, two heads": dict(policy_kwargs=dict(critic_type="mse", n_critics=2)),
+    "actor's own encoder": dict(policy_kwargs=dict(share_features_extractor=False)),
+    "fixed temperature": dict(ent_coef=0.05),
+    "target_update_interval=2": dict(target_update_interval=2, train_freq=2, gradient_steps=2),
+    "n_steps=1": dict(n_steps=1),
+    "AMSGrad": dict(policy_kwargs=dict(optimizer_kwargs=dict(amsgrad=True, weight_decay=1e-2, fused=True))),
+    "Adam with L2 weight decay": dict(
+        policy_kwargs=dict(optimizer_class=th.optim.Adam, optimizer_kwargs=dict(weight_decay=1e-2))
+    ),
+    "no augmentation": dict(image_pad=0),
+    "learning-rate schedule": dict(learning_rate=lambda progress: 1e-3 * progress),
+    "frames as tensors": dict(env=lambda: stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu")),
+}
+
+
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_captured_step_is_the_eager_step(config):
+    eager, captured = train_both(lambda compile: tiny(compile, **CONFIGS[config]), steps=6)
+    assert_same_training(eager, captured)
+
+
+def test_vector_observations_without_n_step_discounts():
+    """MlpPolicy with SB3's ReplayBuffer (``n_steps=1``): batches without discounts (``gamma`` stands in)."""
+    eager, captured = train_both(lambda compile: tiny(compile, "MlpPolicy", gym.make("Pendulum-v1"), n_steps=1), 6)
+    assert eager.replay_buffer.sample(2).discounts is None
+    assert_same_training(eager, captured)
+
+
+def captured_matches_eager(policy: type | str, env_factory: Callable[[], gym.Env], steps: int = 4) -> None:
+    """The compile column of tests/test_config_matrix.py: ``policy`` trains the same under both modes."""
+    eager, captured = train_both(lambda compile: tiny(compile, policy, env_factory()), steps)
+    assert_same_training(eager, captured)
+
+
+def test_frames_are_gathered_into_the_static_buffers():
+    """With frames stored as tensors the replay buffer gathers each batch's stacks into the step's static buffers
+    (no copy of the pixels), and the batches are those of a plain ``sample``."""
+    venv = stacked_env(episode_length=7)
+    space, actions = venv.observation_space, venv.action_space
+    stored, plain = (FrameStackReplayBuffer(64, space, actions, storage_device=d) for d in ("cpu", None))
+    for transition in record_transitions(venv, [np.zeros((1, 2), np.float32)] * 30):
+        for buffer in (stored, plain):
+            buffer.add(*transition)
+    out = tuple(th.zeros(8, *space.shape, dtype=th.uint8) for _ in range(2))
+    np.random.seed(5)
+    with stored.gathering_into(*out):
+        gathered = stored.sample(8)
+    np.random.seed(5)
+    want = plain.sample(8)
+    assert [gathered.observations.data_ptr(), gathered.next_observations.data_ptr()] == [t.data_ptr() for t in out]
+    assert th.equal(gathered.observations, want.observations)
+    assert th.equal(gathered.next_observations, want.next_observations)
+    np.random.seed(5)
+    with stored.gathering_into(*(t[:4] for t in out)):
+        other = stored.sample(8)  # tensors of another batch size: sampled as usual
+    assert other.observations.data_ptr() != out[0].data_ptr() and th.equal(other.observations, want.observations)
+
+    with uncompiled():
+        model = tiny("update", env=stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu"))
+        model.learn(LEARNING_STARTS + 3)
+    static = model._captured.static_observations()
+    with model._captured._gathering():
+        sampled = model.replay_buffer.sample(8)
+    assert [sampled.observations.data_ptr(), sampled.next_observations.data_ptr()] == [t.data_ptr() for t in static]
+
+
+# --- one graph, on the compiler ------------------------------------------------------------------------------------
+
+
+@th._dynamo.config.patch(debug_backend_override=AOT_EAGER)
+def test_traced_step_is_one_graph_without_recompiles():
+    """Dynamo traces the step whole (``fullgraph=True``: a graph break would raise), once: learning-rate changes
+    are tensor values; another batch size traces once more, and no more."""
+    counters = th._dynamo.utils.counters
+
+    def make(compile: bool | str) -> VSimbaSAC:
+        return tiny(compile, learning_rate=lambda progress: 1e-3 * progress)
+
+    eager = make(False)
+    eager.learn(LEARNING_STARTS + 6)
+    captured = make("update")  # the compile probe is compiled here
+    graphs = counters["stats"]["unique_graphs"]
+    captured.learn(LEARNING_STARTS + 6)
+    assert counters["stats"]["unique_graphs"] == graphs + 1
+    assert not counters["graph_break"]
+    lrs = [group["lr"] for opt in captured._captured._optimizers() for group in opt.param_groups]
+    assert lrs == pytest.approx([lr.item() for group in captured._captured._lrs for lr in group])
+    assert lrs[0] == pytest.approx(1e-3 * captured._current_progress_remaining)
+    assert_same_training(eager, captured)
+    for _ in range(2):
+        captured.train(gradient_steps=2, batch_size=4)
+    assert counters["stats"]["unique_graphs"] == graphs + 2
+
+
+# --- no host synchronisation -----------------------------------------------------------------------------------------
+
+#: Tensor methods that read a value to the host (on a GPU: wait for the device).
+HOST_READS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__")
+#: Operators that read a value to the host, whoever calls them (C++ included).
+SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::is_nonzero", "aten::nonzero", "aten::unique")
+
+
+@pytest.mark.parametrize("compile", [False, True, "update"])
+@th._dynamo.config.patch(debug_backend_override=AOT_EAGER)
+def test_gradient_steps_do_not_synchronise(compile, monkeypatch):
+    """``train(gradient_steps=8)`` reads the host once, for its logged values (``.cpu().tolist()``), in every mode.
+    On a CPU no call waits, so what is counted is what would wait on a GPU: the tensor methods that read values and
+    the operators behind them, in Python or C++, in the compiled graphs too (``aot_eager`` runs them as operators)."""
+    with uncompiled() if compile == "update" else contextlib.nullcontext():
+        model = tiny(compile)
+        model.learn(LEARNING_STARTS + 2)  # compiled; the blindness check (every 10k updates) has run
+        calls: list[str] = []
+        for name in HOST_READS:
+            original = getattr(th.Tensor, name)
+
+            def counted(self, *args, _name=name, _original=original, **kwargs):
+                calls.append(_name)
+                return _original(self, *args, **kwargs)
+
+            monkeypatch.setattr(th.Tensor, name, counted)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.train(gradient_steps=8, batch_size=8)
+    assert calls == ["cpu", "tolist"]
+    assert [e.name for e in prof.events() if e.name in SYNC_OPS and not in_fused_adam(e)] == []
+
+
+def in_fused_adam(event: Any) -> bool:
+    """Whether the event is inside a fused Adam(W) step, whose CPU kernel reads each step count (a CPU tensor) with
+    ``item()``: no wait on a CPU, and its CUDA kernel reads them on the device."""
+    parent = event.cpu_parent
+    while parent is not None and not parent.name.startswith(("aten::_fused_adam_", "aten::_fused_adamw_")):
+        parent = parent.cpu_parent
+    return parent is not None
+
+
+def test_non_finite_values_stop_training_from_the_one_read(monkeypatch):
+    with uncompiled():
+        model = tiny("update")
+        model.learn(LEARNING_STARTS + 2)
+        sample = model.replay_buffer.sample
+
+        def poisoned(*args: Any, **kwargs: Any) -> Any:
+            batch = sample(*args, **kwargs)
+            return batch._replace(rewards=th.full_like(batch.rewards, math.nan))
+
+        monkeypatch.setattr(model.replay_buffer, "sample", poisoned)
+        with pytest.raises(FloatingPointError, match="critic_loss"):
+            model.train(gradient_steps=2, batch_size=8)
+
+
+# --- refusals, fallback, saving -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(use_sde=True), r"does not capture gSDE \(use_sde=True\).*Pass use_sde=False, or use compile=True"),
+        (
+            dict(policy_kwargs=dict(optimizer_class=th.optim.RAdam)),
+            r"this model has a RAdam: pass policy_kwargs=dict\(optimizer_class=th.optim.AdamW\)",
+        ),
+    ],
+)
+def test_what_is_not_captured_is_refused(kwargs, message):
+    with pytest.raises(InvalidValueError, match=message):
+        tiny("update", **kwargs)
+
+
+@pytest.mark.parametrize("value", ["fast", 1.0, None])
+def test_compile_takes_bools_and_update(value):
+    with pytest.raises(InvalidValueError, match=r"compile must be False \(eager\), True .* or 'update'"):
+        tiny(value)
+
+
+def test_falls_back_to_eager_with_a_warning(monkeypatch):
+    def unavailable(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("no compiler toolchain")
+
+    monkeypatch.setattr(th, "compile", unavailable)
+    with pytest.warns(UserWarning, match=r"compile='update'\): torch.compile does not work .*no compiler toolchain"):
+        model = tiny("update")
+    assert model._captured is None
+    model.learn(LEARNING_STARTS + 2)
+    assert model._n_updates == 2
+
+
+def test_saved_models_and_optimiser_states_are_those_of_eager_mode(tmp_path):
+    """A captured run saves what an eager run saves (its optimiser states are the optimisers' own), and a model
+    saved by either mode goes on in the other as it would have gone on in its own."""
+    eager, captured = train_both(tiny, steps=4)
+    captured.save(tmp_path / "captured")
+    eager.save(tmp_path / "eager")
+    env = RandomImageEnv(shape=FRAME)
+    to_eager = VSimbaSAC.load(tmp_path / "captured", env=env, compile=False)
+    assert to_eager._captured is None
+    assert_same_training(captured, to_eager, atol=0.0, log_rel=None)  # saved and loaded as they were
+    with uncompiled():
+        to_captured = VSimbaSAC.load(tmp_path / "eager", env=env, compile="update")
+        assert isinstance(to_captured._captured, CapturedUpdate)
+        buffer = eager.replay_buffer
+        batch = buffer.sample(8)
+        buffer.sample = lambda *args, **kwargs: batch
+        for model in (eager, to_captured, captured, to_eager):
+            model.set_logger(configure(None, []))
+            model.replay_buffer = buffer
+            th.manual_seed(9)
+            model.train(gradient_steps=2, batch_size=8)
+    assert_same_training(eager, to_captured)
+    assert_same_training(captured, to_eager)
+
+
+def test_cuda_graph_path_replays_static_tensors(monkeypatch):
+    """The CUDA-graph logic on a CPU, with a recording that replays the compiled step on the tensors it was recorded
+    with (as a CUDA graph reads the addresses it was recorded with): after the warm-up steps every step is a replay
+    of the static buffers, new optimiser state tensors (``load_state_dict``) are recorded anew, and the run is the
+    eager one."""
+    recordings: list[int] = []
+
+    def record(self: CapturedUpdate, args: tuple[Any, ...]) -> tuple[Any, th.Tensor]:
+        recordings.append(self.model.num_timesteps)
+        output = th.empty(len(self.log_keys))
+
+        def replay() -> None:
+            with th.no_grad():
+                output.copy_(self._step(*args))
+
+        return SimpleNamespace(replay=replay), output
+
+    monkeypatch.setattr(CapturedUpdate, "_record", record)
+    settings = dict(target_update_interval=2, train_freq=2, gradient_steps=2)
+    runs = []
+    for compile in (False, "update"):  # one after the other: each run seeds torch's RNG when it is built
+        with uncompiled():
+            model = tiny(compile, **settings)
+            if compile:
+                model._captured.use_graph = True
+            model.learn(LEARNING_STARTS + 8)
+            if compile:
+                assert len(recordings) == 2  # two variants of the step: with and without the target update
+            model.critic.optimizer.load_state_dict(copy.deepcopy(model.critic.optimizer.state_dict()))
+            model.learn(4, reset_num_timesteps=False)
+        runs.append(model)
+    assert len(recordings) == 4  # new state tensors: both variants recorded again
+    assert_same_training(*runs)
+
+
+# --- gpu_check.sh ---------------------------------------------------------------------------------------------------
+
+
+def load_benchmark(name: str) -> Any:
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_inductor_update_counts_and_agreement_with_eager():
+    """The captured step as users run it (inductor): at most 8 compiled-region calls and 50 top-level aten calls
+    outside them per gradient step; after 50 updates within the tolerance of docs/guide/speed.md ("Compiled
+    updates") of the eager run; the same seed twice gives the same parameters."""
+    counts = load_benchmark("update_speed").dispatches
+    eager = tiny()
+    eager.learn(LEARNING_STARTS + 50)
+    runs = []
+    for _ in range(2):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UserWarning)  # a fallback to eager would make this test vacuous
+            model = tiny("update")
+        model.learn(LEARNING_STARTS + 50)
+        runs.append(model)
+    assert_same_training(eager, runs[0], atol=1e-4, log_rel=1e-2)
+    for a, b in zip(runs[0].policy.state_dict().values(), runs[1].policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    step = counts(lambda: runs[0].train(gradient_steps=1, batch_size=8), th.device("cpu"), steps=3)
+    assert step["regions"] <= 8 and step["aten_outside"] <= 50, step

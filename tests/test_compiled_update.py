@@ -24,13 +24,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from helpers import RandomImageEnv, record_transitions
+from helpers import DictImageEnv, RandomImageEnv, record_transitions
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 from torch.profiler import ProfilerActivity, profile
 
 from sb3_vsimba import VSimbaSAC
 from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.baselines import DrQv2Policy
 from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.compiled_update import CapturedUpdate, shift_images, squashed_gaussian
 from sb3_vsimba.errors import InvalidValueError
@@ -72,7 +73,8 @@ def uncompiled() -> Iterator[None]:
 
 def tiny(compile: bool | str = False, policy: Any = "CnnPolicy", env: Any = None, **kwargs: Any) -> VSimbaSAC:
     """A small model on 16x16 frames whose learn() starts updating after ``LEARNING_STARTS`` steps."""
-    policy_kwargs = dict(SMALL if policy in ("CnnPolicy", "MlpPolicy", "MultiInputPolicy") else SMALL_BASELINE)
+    baseline = isinstance(policy, type) and issubclass(policy, DrQv2Policy)
+    policy_kwargs = dict(SMALL_BASELINE if baseline else SMALL)
     policy_kwargs.update(kwargs.pop("policy_kwargs", {}))
     settings = dict(buffer_size=200, learning_starts=LEARNING_STARTS, batch_size=8, seed=0)
     settings.update(kwargs)
@@ -208,9 +210,19 @@ def test_vector_observations_without_n_step_discounts():
     assert_same_training(eager, captured)
 
 
-def captured_matches_eager(policy: type | str, env_factory: Callable[[], gym.Env], steps: int = 4) -> None:
+#: An env for each policy of the compile column of tests/test_config_matrix.py.
+POLICY_ENVS: dict[str, Callable[[], gym.Env]] = {
+    "CnnPolicy": lambda: RandomImageEnv(shape=FRAME),
+    "MlpPolicy": lambda: gym.make("Pendulum-v1"),
+    "MultiInputPolicy": DictImageEnv,
+    "DrQv2Policy": lambda: RandomImageEnv(shape=FRAME),
+    "ImpalaPolicy": lambda: RandomImageEnv(shape=(3, 32, 32)),
+}
+
+
+def captured_matches_eager(policy: type) -> None:
     """The compile column of tests/test_config_matrix.py: ``policy`` trains the same under both modes."""
-    eager, captured = train_both(lambda compile: tiny(compile, policy, env_factory()), steps)
+    eager, captured = train_both(lambda compile: tiny(compile, policy, POLICY_ENVS[policy.__name__]()), steps=4)
     assert_same_training(eager, captured)
 
 

@@ -5,7 +5,8 @@ A cell builds the policy with one switch and either checks on the built modules 
 everywhere docs/recipe.md ("Ablations") and the policy docstrings say (actor, critic, target heads and every features
 extractor: no LayerNorm left, no residual add, the scalar head, the widths), or checks that the combination is refused
 with an ``InvalidValueError`` that names the policy, the switch and the fix. The default column also checks the
-parameter counts of docs/recipe.md ("Parameter counts") at 84x84.
+parameter counts of docs/recipe.md ("Parameter counts") at 84x84. The last column is an algorithm keyword,
+``VSimbaSAC(compile="update")``: its cells train a small model with the policy and check it against eager training.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from test_compiled_update import captured_matches_eager
 from torch import nn
 
 from sb3_vsimba.baselines import DrQv2Policy, ImpalaPolicy
@@ -245,6 +247,11 @@ def check_support(policy: VSimbaPolicy, kind: type) -> None:
         th.testing.assert_close(q_networks.support, th.linspace(-10.0, 10.0, 51))
 
 
+def check_compile_update(policy: VSimbaPolicy, kind: type) -> None:
+    """``VSimbaSAC(kind, compile="update")`` (an algorithm keyword, so built here) trains as the eager model does."""
+    captured_matches_eager(kind)
+
+
 #: Each policy's own extractor keyword for the "features_extractor_kwargs" column.
 OWN_EXTRACTOR_KEYWORD = {
     CnnPolicy: dict(hidden_channels=16),
@@ -284,6 +291,7 @@ COLUMNS: dict[str, tuple[dict[str, Any] | Callable[[type], dict[str, Any]], Call
     ),
     "support n_atoms/v_min/v_max": (dict(n_atoms=51, v_min=-10.0, v_max=10.0), check_support),
     "support with critic_type='mse'": (dict(critic_type="mse", n_atoms=51), check_support),
+    "VSimbaSAC(compile='update')": ({}, check_compile_update),
 }
 
 A = "accepts"
@@ -312,6 +320,7 @@ BASELINE = {
     "features_extractor_kwargs (own keyword)": A,
     "support n_atoms/v_min/v_max": DRQ_NO.format(policy="{policy}", switch="n_atoms"),
     "support with critic_type='mse'": DRQ_NO.format(policy="{policy}", switch="n_atoms"),
+    "VSimbaSAC(compile='update')": A,
 }
 VSIMBA_ROW = {
     **{column: A for column in COLUMNS},
@@ -356,7 +365,7 @@ def test_every_switch_on_every_policy(no_orthogonal_init, capsys):
             f"\nconfiguration matrix: {len(POLICIES)} policies x {len(COLUMNS)} columns = {len(outcomes)} cells, "
             f"{accepted} accept, {len(outcomes) - accepted} refuse"
         )
-    assert (len(outcomes), accepted) == (90, 58)  # the counts docs/guide/sac_compat.md gives
+    assert (len(outcomes), accepted) == (95, 63)  # the counts docs/guide/sac_compat.md gives
 
 
 @pytest.mark.parametrize("action_dim", [1, 6])

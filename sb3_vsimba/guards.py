@@ -26,7 +26,14 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecNormalize,
+    unwrap_vec_wrapper,
+)
 
 from sb3_vsimba.diagnostics import blind_pair_fraction
 from sb3_vsimba.envs.registration import ENV_IDS
@@ -122,6 +129,37 @@ def still_frames(frames: th.Tensor, per_frame: int) -> th.Tensor:
     return frames[:, -per_frame:].repeat(1, frames.shape[1] // per_frame, 1, 1)
 
 
+class EnvFacts:
+    """What the guards read of the model's env through ``get_attr`` (whether every env is a ``vsimba/`` env, and
+    :func:`env_signature`), read once per env: ``get_attr`` talks to ``SubprocVecEnv`` workers, which may be stepping
+    while ``train()`` runs (``overlap_env``). ``VSimbaGuards`` reads them at set-up and on ``set_env``.
+
+    :param model: the algorithm
+    """
+
+    def __init__(self, model: SAC):
+        self.model = model
+        self._env: Any = None
+        self._paper, self._signature = False, None
+
+    def refresh(self) -> None:
+        env = self.model.env
+        if env is not self._env:
+            self._env, self._paper, self._signature = env, uses_paper_envs(env), env_signature(env)
+
+    @property
+    def paper_envs(self) -> bool:
+        """Whether every env is one of the package's ``vsimba/`` envs."""
+        self.refresh()
+        return self._paper
+
+    @property
+    def signature(self) -> str | None:
+        """:func:`env_signature` of the env."""
+        self.refresh()
+        return self._signature
+
+
 def _named(mode: Any, key: str) -> str:
     return f"{mode!r}" + (f" on image key {key!r}" if key else "")
 
@@ -143,8 +181,8 @@ class InputNormalizationChoice:
     :param model: the algorithm
     """
 
-    def __init__(self, model: SAC):
-        self.model = model
+    def __init__(self, model: SAC, env: EnvFacts):
+        self.model, self.env = model, env
         #: Whether the first frames of the current env were looked at (they are, at the first ``train()``).
         self.frames_checked = False
 
@@ -154,7 +192,8 @@ class InputNormalizationChoice:
         policy_class = self.model.policy_class
         if not (isinstance(policy_class, type) and issubclass(policy_class, (CnnPolicy, MultiInputPolicy))):
             return False
-        return bool(image_spaces(self.model.observation_space))
+        space = getattr(self.model, "observation_space", None)  # none yet while load() builds the model
+        return space is not None and bool(image_spaces(space))
 
     def _modes(self) -> dict[str, Any]:
         value = self.model.policy_kwargs["input_normalization"]
@@ -174,7 +213,7 @@ class InputNormalizationChoice:
         n_stack = frame_stack_size(env)
         per_frame = channels_per_frame(space, n_stack)
         colour = per_frame == 3 if n_stack else space.shape[0] % 3 == 0
-        if not uses_paper_envs(env):
+        if not self.env.paper_envs:
             return AUTO_IMAGE_INPUT_NORMALIZATION, (
                 "not one of the paper's envs: the LayerNorm over the whole frame, which keeps brightness (a per-pixel "
                 "channel LayerNorm maps gray, white and black pixels, and single-channel images, to one value)"
@@ -269,6 +308,19 @@ class InputNormalizationChoice:
         return True
 
 
+def env_signature(env: VecEnv | None) -> str | None:
+    """What the blindness check last ran on, saved with the model: the envs' registered ids (and, for envs in this
+    process, their classes) and the frame stack. A model loaded onto envs with another signature checks again before
+    its next update; one resumed on its own envs keeps its schedule, so its logs are those of the run it continues."""
+    if env is None:
+        return None
+    ids = [str(getattr(spec, "id", None)) for spec in env.get_attr("spec")]
+    base = env.unwrapped
+    if isinstance(base, DummyVecEnv):  # its envs live here: their classes cost nothing to read
+        ids = [f"{i}:{type(e.unwrapped).__qualname__}" for i, e in zip(ids, base.envs, strict=True)]
+    return f"{','.join(ids)};stack={frame_stack_size(env)}"
+
+
 def _probe_observations(model: SAC) -> th.Tensor | dict[str, th.Tensor] | None:
     """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
     or ``None`` while it holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS`. NumPy's global RNG, which the buffers
@@ -291,22 +343,27 @@ class BlindnessCheck:
     set-up or a new env and every :data:`BLINDNESS_CHECK_INTERVAL` updates, outside the gradient steps; its figures
     are read with one host synchronisation per check. Logged as ``train/blind_pairs`` (``train/blind_pairs/<key>``
     per image key of ``Dict`` observations); at :data:`BLIND_PAIRS_WARNING` or more a warning names the encoder, the
-    figure and the fix, once per encoder.
+    figure and the fix, once per encoder and env. The schedule (``model._blindness_next_update``, and
+    ``model._blindness_env``, the :func:`env_signature` it was made for) is saved with the model.
 
     :param model: the algorithm
     """
 
-    def __init__(self, model: SAC):
-        self.model = model
-        self.reset()
+    def __init__(self, model: SAC, env: EnvFacts):
+        self.model, self.env = model, env
+        self.warned: set[str] = set()
+        model._blindness_next_update, model._blindness_env = 0, None
 
     def reset(self) -> None:
-        """Check again before the next update, and warn again (a new env)."""
-        self.next_update = 0
-        self.warned: set[str] = set()
+        """Check again before the next update (``set_env``)."""
+        self.model._blindness_env = None
 
     def due(self) -> bool:
-        return self.model._n_updates >= self.next_update
+        model = self.model
+        if model._blindness_env != self.env.signature:
+            self.warned.clear()
+            return True
+        return model._n_updates >= model._blindness_next_update
 
     def _encoders(self) -> dict[str, Any]:
         extractor = self.model.critic.features_extractor
@@ -321,7 +378,8 @@ class BlindnessCheck:
         :param observations: the probe (:func:`_probe_observations`)
         """
         model = self.model
-        self.next_update = model._n_updates + BLINDNESS_CHECK_INTERVAL
+        model._blindness_next_update = model._n_updates + BLINDNESS_CHECK_INTERVAL
+        model._blindness_env = self.env.signature
         n_stack = frame_stack_size(model.env)
         spaces_ = image_spaces(model.observation_space)
         rows: list[tuple[str, str, str]] = []
@@ -465,7 +523,7 @@ def scaler_restart_rule(model: SAC) -> tuple[bool, str]:
     """
     if not bootstraps_time_limits(model):
         return True, "handle_timeout_termination=False: the TD target stops at time limits, so G restarts there"
-    if uses_paper_envs(model.env):
+    if model.guards.env.paper_envs:
         return True, "the paper's envs: G restarts at every episode end, as in the paper"
     return False, "G carries through time limits, as the TD target bootstraps through them"
 
@@ -709,8 +767,9 @@ class VSimbaGuards:
 
     def __init__(self, model: SAC):
         self.model = model
-        self.input_normalization = InputNormalizationChoice(model)
-        self.blindness = BlindnessCheck(model)
+        self.env = EnvFacts(model)
+        self.input_normalization = InputNormalizationChoice(model, self.env)
+        self.blindness = BlindnessCheck(model, self.env)
         self.clipping = TargetClipWatch(model)
 
     def before_build(self, n_stack: int | None) -> None:
@@ -718,6 +777,7 @@ class VSimbaGuards:
 
         :param n_stack: frames per observation of a ``VecFrameStack`` of images, else ``None``
         """
+        self.env.refresh()
         fall_back_to_one_step_returns(self.model)
         self.input_normalization.decide()
         warn_on_discount_mismatch(self.model)
@@ -729,6 +789,7 @@ class VSimbaGuards:
 
     def env_changed(self) -> None:
         """After ``set_env``: decide the input normalisation and the reward scaling again, check again."""
+        self.env.refresh()
         self.input_normalization.frames_checked = False
         self.input_normalization.revisit()
         configure_reward_scaling(self.model)

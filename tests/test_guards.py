@@ -177,6 +177,40 @@ def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_p
     assert checked[-1] == (12, False)
 
 
+def test_a_resumed_model_keeps_its_schedule_and_a_moved_one_checks_again(tmp_path, monkeypatch):
+    """The schedule is saved with the model: loaded onto its own kind of env (a checkpoint's resume) it continues,
+    so the resumed run logs what the uninterrupted one logs; loaded onto another env it checks before its first
+    update there, once the new (empty) replay buffer holds BLINDNESS_MIN_TRANSITIONS (16) transitions."""
+
+    class OtherSquare(GraySquare):
+        pass
+
+    model = VSimbaSAC(
+        "CnnPolicy",
+        CASES["static colour patch"](),
+        buffer_size=200,
+        batch_size=8,
+        learning_starts=20,
+        seed=0,
+        policy_kwargs=SMALL,
+    )
+    model.learn(22)
+    model.save(tmp_path / "model")
+    checked = []
+    for env, want in (
+        (DummyVecEnv([lambda: GraySquare(3, patch=True)]), []),
+        (DummyVecEnv([lambda: OtherSquare(3, patch=True)]), [2 + 15]),
+    ):
+        loaded = VSimbaSAC.load(tmp_path / "model", env=env)
+        assert loaded._blindness_next_update == 10_000 and loaded._n_updates == 2
+        run = loaded.guards.blindness.run
+        monkeypatch.setattr(
+            loaded.guards.blindness, "run", lambda obs, m=loaded, r=run: (checked.append(m._n_updates), r(obs))
+        )
+        loaded.learn(20, reset_num_timesteps=False)
+        assert checked == want
+
+
 def test_observations_that_never_change_are_named():
     class Constant(GraySquare):
         def step(self, action):

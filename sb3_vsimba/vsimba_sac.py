@@ -77,11 +77,9 @@ class VSimbaSAC(PipelineMixin, SAC):
     :param action_noise: optional exploration noise
     :param replay_buffer_class: replay buffer class (SB3's choice when ``None``)
     :param replay_buffer_kwargs: its keyword arguments
-    :param optimize_memory_usage: store each observation once (SB3's memory-saving variant; with n-step returns
-        :class:`~sb3_vsimba.buffers.MemoryEfficientNStepReplayBuffer`). Frame-stacked images always get
-        :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer`, which stores every frame once and bootstraps through time
-        limits; elsewhere SB3's rules hold (:func:`sb3_vsimba.guards.check_memory_optimization`;
-        docs/guide/replay.md, "Which buffer", has every combination)
+    :param optimize_memory_usage: store each observation once (SB3's memory-saving variant); frame-stacked images
+        always get :class:`~sb3_vsimba.buffers.FrameStackReplayBuffer` (every frame once, bootstrapping through time
+        limits); :func:`sb3_vsimba.guards.check_memory_optimization` and docs/guide/replay.md have every case
     :param n_steps: TD steps (3)
     :param ent_coef: ``"auto_<init>"`` to learn the temperature from ``init`` (``"auto_0.01"``), or a float
     :param target_update_interval: gradient steps between target updates (1)
@@ -104,20 +102,18 @@ class VSimbaSAC(PipelineMixin, SAC):
         (:class:`~sb3_vsimba.compiled_update.CapturedUpdate`; refused for gSDE and optimisers other than Adam(W)).
         Where each pays: docs/guide/speed.md, "Compiled updates". Where ``torch.compile`` cannot run a warning says so
         and the update stays eager.
-    :param overlap_env: run each update while the VecEnv's workers step (``step_async``, update, ``step_wait``;
-        :class:`~sb3_vsimba.pipeline.PipelineMixin`): the update does not see the transition in flight, the rest is
-        SB3's loop. ``"auto"``: on when the envs step in ``SubprocVecEnv`` workers, decided at each ``learn()``
-        (:meth:`~sb3_vsimba.pipeline.PipelineMixin.overlaps_env_steps`); ``True`` / ``False`` force it; see
-        docs/guide/speed.md
+    :param overlap_env: run each update while the VecEnv's workers step (:class:`~sb3_vsimba.pipeline.PipelineMixin`):
+        the update does not see the transition in flight. ``"auto"``: on when the envs step in ``SubprocVecEnv``
+        workers, decided at each ``learn()`` (:meth:`~sb3_vsimba.pipeline.PipelineMixin.overlaps_env_steps`);
+        ``True`` / ``False`` force it; docs/guide/speed.md
     :param prefetch: sample the next replay batch of a ``train()`` call in a background thread while the current
         update runs (on CUDA on a side stream); bitwise the same batches. It helps when a call runs several gradient
         steps (``n_envs > 1`` with ``gradient_steps=-1``, or ``train_freq > 1``)
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder
-    :param policy_kwargs: keyword arguments of the policy (see :class:`VSimbaPolicy`, ablation switches). Its
-        ``input_normalization`` (``"auto"`` by default) is decided at set-up for the image policies, per image key:
-        ``"channel"`` (the paper's port) on the paper's ``vsimba/`` envs with colour frames, ``"frame"`` (keeps
-        brightness) otherwise, decided again on another env where a saved choice would be blind
+    :param policy_kwargs: keyword arguments of the policy (:class:`VSimbaPolicy`, ablation switches). Its
+        ``input_normalization`` (``"auto"``) is decided per image key: the port's ``"channel"`` on the paper's
+        ``vsimba/`` envs with colour frames, else ``"frame"``, which keeps brightness
         (:class:`sb3_vsimba.guards.InputNormalizationChoice`; docs/recipe.md, Encoder); saved with the model
     :param verbose: verbosity level
     :param seed: random seed

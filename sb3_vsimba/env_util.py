@@ -1,7 +1,9 @@
 """Build the paper's training VecEnv for a V-Simba id, and the discount heuristic (docs/recipe.md, Environment
 pipeline and Discount heuristic)."""
 
-from collections.abc import Mapping
+import signal
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -12,6 +14,55 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecChec
 
 from sb3_vsimba.envs.registration import ACTION_REPEAT, suite_info
 from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
+
+#: The signals that env worker processes ignore: the scheduler's preemption signals and the terminal's Ctrl-C.
+WORKER_IGNORED_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
+
+
+class _IgnoringSignals:
+    """An env factory that first makes the process it runs in (a worker) ignore :data:`WORKER_IGNORED_SIGNALS`.
+
+    :param env_fn: the factory of the env
+    """
+
+    def __init__(self, env_fn: Callable[[], gym.Env]) -> None:
+        self.env_fn = env_fn
+
+    def __call__(self) -> gym.Env:
+        for signum in WORKER_IGNORED_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, WORKER_IGNORED_SIGNALS)  # blocked while the worker started
+        return self.env_fn()
+
+
+@contextmanager
+def _blocked(signals: Sequence[signal.Signals]) -> Iterator[None]:
+    """Hold ``signals`` back from this thread (they are delivered afterwards), and from the processes it starts."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+class SignalSafeSubprocVecEnv(SubprocVecEnv):
+    """SB3's ``SubprocVecEnv`` whose worker processes ignore ``SIGTERM``, ``SIGUSR1`` and ``SIGINT``.
+
+    A cluster scheduler preempts a job by signalling every process of it (Slurm's preemption and ``scancel``, a
+    Kubernetes pod's end): workers that die on the signal end the run at its next step, before the training
+    process, which handles it, has written its checkpoint (:mod:`sb3_vsimba.checkpoints.preemption`). These workers
+    leave the decision to the training process and end when it closes them, or when it dies (their pipe closes).
+    The signals are held back while the workers start and ignored from the first line they run; a worker forked by
+    a ``forkserver`` started before, without them held back, can still die on a signal in its first milliseconds.
+    ``make_vsimba_env`` and ``sb3-vsimba train --vec-env subproc`` use it for ``SubprocVecEnv``.
+
+    :param env_fns: the env factories, one per worker
+    :param start_method: ``multiprocessing`` start method, as for ``SubprocVecEnv``
+    """
+
+    def __init__(self, env_fns: list[Callable[[], gym.Env]], start_method: str | None = None) -> None:
+        with _blocked(WORKER_IGNORED_SIGNALS):
+            super().__init__([_IgnoringSignals(env_fn) for env_fn in env_fns], start_method)
 
 
 def heuristic_discount(episode_length: int) -> float:
@@ -73,7 +124,8 @@ def make_vsimba_env(
     :param seed: env ``i`` is reset with ``seed + i`` first (and its action space seeded); ``None``: unseeded.
         Build an evaluation env with another seed (``sb3-vsimba train`` uses ``seed + 1000``), or it replays the
         training envs' initial states
-    :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
+    :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv`` (then :class:`SignalSafeSubprocVecEnv`, whose
+        workers leave a preemption signal to the training process)
     :param frame_stack: frames per observation (3 in the paper, Appendix E); 1 leaves single frames
     :param reward_scaling: add :class:`~sb3_vsimba.vec_env.VecReturnScaling` (on for training, docs/recipe.md,
         Reward scaling; turn it off for evaluation envs). Without it, ``VSimbaSAC``'s default
@@ -89,6 +141,8 @@ def make_vsimba_env(
     :return: the VecEnv and the discount
     """
     suite = suite_info(env_id)
+    if vec_env_cls is SubprocVecEnv:
+        vec_env_cls = SignalSafeSubprocVecEnv
     if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
         raise ValueError(f"frame_stack must be a positive int (the paper uses 3), got {frame_stack!r}")
     env_kwargs = dict(env_kwargs or {})

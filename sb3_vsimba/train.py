@@ -12,8 +12,11 @@ Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--ev
 - ``-optimize`` samples the V-Simba search space of :mod:`sb3_vsimba.hyperparams_opt`;
 - crash-safe checkpoints (:mod:`sb3_vsimba.checkpoints`) in ``<run>/checkpoints``, on by default for runs of
   :data:`LONG_RUN_STEPS` agent steps or more: ``--checkpoint-freq N`` (agent steps; 0 turns them off),
-  ``--keep-checkpoints K`` (default 2); ``--resume RUN_DIR`` continues the run in ``RUN_DIR`` (a folder
-  ``<log-folder>/<algo>/<env>_<n>``) from its newest complete checkpoint, given the run's own command line.
+  ``--keep-checkpoints K`` (default 2), ``--checkpoint-folder DIR`` (another folder; one run's checkpoints per
+  folder); ``--resume RUN_DIR`` continues the run in ``RUN_DIR`` (a folder ``<log-folder>/<algo>/<env>_<n>``) from
+  its newest complete checkpoint (in ``--checkpoint-folder`` when given), given the run's own command line;
+- ``--vec-env subproc`` envs ignore the preemption signals (:class:`~sb3_vsimba.env_util.SignalSafeSubprocVecEnv`),
+  so that a signal to the whole job ends the run with a checkpoint.
 
 rl-zoo3 has no plugin hook for algorithms: :func:`register` extends its tables the way its documentation does
 for SBX (``rl_zoo3.ALGOS[name] = cls``), plus its Optuna sampler tables and the experiment manager that
@@ -41,7 +44,7 @@ from rl_zoo3.utils import get_class_by_name
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, ProgressBarCallback
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv
 
 from sb3_vsimba.callbacks import VSimbaEvalCallback
 from sb3_vsimba.checkpoints import (
@@ -51,7 +54,7 @@ from sb3_vsimba.checkpoints import (
     load_checkpoint,
     resume_callbacks,
 )
-from sb3_vsimba.env_util import heuristic_discount, make_vsimba_env
+from sb3_vsimba.env_util import SignalSafeSubprocVecEnv, heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import ENV_IDS, suite_info
 from sb3_vsimba.envs.registration import NAMESPACE, unknown_name_error
 from sb3_vsimba.errors import InputNotFoundError, InvalidValueError
@@ -159,6 +162,7 @@ class VSimbaExperimentManager(ExperimentManager):
         *args: Any,
         checkpoint_freq: int | None = None,
         keep_checkpoints: int = 2,
+        checkpoint_folder: str | None = None,
         resume: str | None = None,
         overlap_env: bool | None = None,
         **kwargs: Any,
@@ -168,6 +172,7 @@ class VSimbaExperimentManager(ExperimentManager):
         :param checkpoint_freq: agent steps between crash-safe checkpoints; ``None``: :data:`DEFAULT_CHECKPOINT_FREQ`
             for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
         :param keep_checkpoints: checkpoints kept
+        :param checkpoint_folder: the folder of the checkpoints (``None``: ``<run>/checkpoints``)
         :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
         :param overlap_env: ``VSimbaSAC(overlap_env=...)`` forced on or off; ``None``: ``VSimbaSAC``'s default,
             ``"auto"``, which overlaps with ``--vec-env subproc`` (docs/guide/speed.md)
@@ -181,6 +186,9 @@ class VSimbaExperimentManager(ExperimentManager):
         self.gamma: float | None = None
         self.checkpoint_freq = checkpoint_freq
         self.keep_checkpoints = keep_checkpoints
+        self.checkpoint_folder = checkpoint_folder
+        if self.vec_env_class is SubprocVecEnv:
+            self.vec_env_class = SignalSafeSubprocVecEnv
         self.overlap_env = overlap_env
         self._resume_from: Checkpoint | None = None
         self._resume_state: dict[str, Any] | None = None
@@ -188,7 +196,7 @@ class VSimbaExperimentManager(ExperimentManager):
             if self.continue_training:
                 raise InvalidValueError("Pass either --resume RUN_DIR (a checkpointed run) or -i MODEL.zip, not both")
             try:
-                checkpoint = latest_checkpoint(Path(resume) / "checkpoints")
+                checkpoint = latest_checkpoint(checkpoint_folder or Path(resume) / "checkpoints")
             except FileNotFoundError as error:  # no such run folder, or no complete checkpoint in it
                 raise InputNotFoundError(f"--resume {resume}: {error}") from error
             self.save_path = str(resume)
@@ -346,7 +354,10 @@ class VSimbaExperimentManager(ExperimentManager):
         if freq > 0 and not self.optimize_hyperparameters:
             self.callbacks.append(
                 ResumableCheckpointCallback(
-                    freq, Path(self.save_path) / "checkpoints", keep_last=self.keep_checkpoints, verbose=self.verbose
+                    freq,
+                    self.checkpoint_folder or Path(self.save_path) / "checkpoints",
+                    keep_last=self.keep_checkpoints,
+                    verbose=self.verbose,
                 )
             )
 
@@ -451,6 +462,9 @@ def train(argv: Sequence[str] | None = None) -> None:
     ours = argparse.ArgumentParser(prog=PROG, add_help=False)
     ours.add_argument("--checkpoint-freq", type=_int_at_least(0), help="agent steps between checkpoints (0: none)")
     ours.add_argument("--keep-checkpoints", type=_int_at_least(1), default=2, help="checkpoints kept")
+    ours.add_argument(
+        "--checkpoint-folder", help="folder of the checkpoints, one run's per folder (default: RUN_DIR/checkpoints)"
+    )
     ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
     ours.add_argument(
         "--overlap-env",

@@ -9,6 +9,7 @@ Run as a script, this file is the training process that the SIGTERM test signals
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import random
 import signal
@@ -16,6 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,7 +30,6 @@ from test_checkpoints import (
     EVAL_FREQ,
     EVAL_SEED,
     TINY_POLICY,
-    PrintSteps,
     assert_same,
     evaluations,
     make_env,
@@ -46,6 +47,7 @@ from sb3_vsimba.checkpoints import (
     TrainingPreempted,
     find_checkpoints,
     latest_checkpoint,
+    preemption,
     resume,
 )
 from sb3_vsimba.checkpoints.store import read_replay_buffer
@@ -182,6 +184,24 @@ def test_a_handler_left_by_a_learn_that_raised_gives_the_signal_its_previous_act
         signal.signal(signal.SIGUSR1, previous)
 
 
+def test_the_preemption_message_is_safe_inside_a_write_to_stderr(monkeypatch, capfd):
+    """A signal that lands while the program writes to stderr (a progress bar blocked on a full pipe) runs the
+    handler inside that write: its message must not go through ``sys.stderr`` again, which raises ``RuntimeError:
+    reentrant call`` there and ends the run without its checkpoint."""
+
+    class Interrupted(io.RawIOBase):
+        def writable(self) -> bool:
+            return True
+
+        def write(self, data: Any) -> int:
+            preemption._say("SIGTERM received")  # the handler, between two bytecodes of this write
+            return len(data)
+
+    monkeypatch.setattr(sys, "stderr", io.TextIOWrapper(io.BufferedWriter(Interrupted()), write_through=True))
+    print("progress", file=sys.stderr, flush=True)
+    assert f"[pid {os.getpid()}] SIGTERM received" in capfd.readouterr().err
+
+
 # -- a real SIGTERM from outside ---------------------------------------------------------------------------------
 
 
@@ -191,16 +211,17 @@ def test_sigterm_at_a_random_step_exits_in_the_grace_period_and_resumes_bitwise(
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     log = run_dir / "stderr.txt"
+    target = random.randrange(82, 125)  # after two evaluations; a checkpoint after it cannot be due again
     process = subprocess.Popen(
-        [sys.executable, __file__, str(run_dir), str(total)],
+        [sys.executable, __file__, str(run_dir), str(total), "--wait-at-step", str(target)],
         stdout=subprocess.PIPE,
         stderr=log.open("w"),
         text=True,
         env={**os.environ, "PYTHONWARNINGS": "ignore"},
     )
     process.log = log  # type: ignore[attr-defined]
-    target = random.randrange(82, 125)  # after two evaluations; a checkpoint after it cannot be due again
-    read_until(process, "step", str(target))
+    # The child waits at the target step for the signal, however far behind this reader is.
+    read_until(process, "waiting", "at", str(target))
     process.send_signal(signal.SIGTERM)
     sent = time.monotonic()
     process.communicate(timeout=120)
@@ -209,7 +230,7 @@ def test_sigterm_at_a_random_step_exits_in_the_grace_period_and_resumes_bitwise(
     assert process.returncode == PREEMPTED_EXIT_CODE, log.read_text()[-3000:]
     assert seconds < GRACE_SECONDS
     at = latest_checkpoint(run_dir / "checkpoints").num_timesteps
-    assert target <= at < total and len(find_checkpoints(run_dir / "checkpoints")) == 1
+    assert at == target and len(find_checkpoints(run_dir / "checkpoints")) == 1
     assert f"preempted by SIGTERM at step {at}" in log.read_text()
     assert_resumed_is_reference(run_dir, tmp_path / "ref", total, at, n_envs=1)
 
@@ -266,14 +287,33 @@ def test_cli_train_preempted_by_sigterm_resumes_with_every_transition_and_evalua
         np.testing.assert_array_equal(kept, stored, err_msg=name)
 
 
+class WaitForSignal(BaseCallback):
+    """At step ``step``, says so and waits until ``signals`` has received a preemption signal (at most 10 min): the
+    step at which a signal from outside lands, whatever the speed of the process that sends it."""
+
+    def __init__(self, step: int, signals: ckpt.PreemptionSignals) -> None:
+        super().__init__()
+        self.step, self.signals = step, signals
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.step:
+            print(f"waiting at {self.step}", flush=True)
+            deadline = time.monotonic() + 600
+            while self.signals.received is None and time.monotonic() < deadline:
+                time.sleep(0.01)  # the handler runs between two sleeps; signal.pause() could miss an early signal
+        return True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description="The training process of test_sigterm_at_a_random_step_...")
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("total", type=int)
+    parser.add_argument("--wait-at-step", type=int, required=True)
     args = parser.parse_args()
     th.set_num_threads(1)
     model = make_model(make_env())
-    model.learn(args.total, callback=[*callbacks(args.run_dir), PrintSteps()])
+    run_callbacks = callbacks(args.run_dir)
+    model.learn(args.total, callback=[*run_callbacks, WaitForSignal(args.wait_at_step, run_callbacks[1].preemption)])
 
 
 if __name__ == "__main__":

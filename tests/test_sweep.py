@@ -5,6 +5,7 @@ run is mostly the start of its process. The grid, SIGKILL and overhead tests are
 (two variants, then a second invocation that starts no run) stays in the default suite.
 """
 
+import contextlib
 import json
 import math
 import os
@@ -16,6 +17,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -27,10 +29,11 @@ from sb3_vsimba.baselines import DrQv2Policy
 from sb3_vsimba.buffers import GPU_SHARE_ENV, estimate_memory
 from sb3_vsimba.cli import plot
 from sb3_vsimba.envs import PAPER_TASKS
-from sb3_vsimba.sweep import VARIANTS, RunSpec, plan_runs, run_sweep, sweep_status
+from sb3_vsimba.sweep import VARIANTS, RunSpec, engine, plan_runs, run_sweep, sweep_status
 from sb3_vsimba.sweep.cli import sweep
 from sb3_vsimba.sweep.engine import RunFailed, train_environment, train_task
 from sb3_vsimba.sweep.grid import PROCESS_MARGIN, parse_bytes, parse_seeds, parse_tasks
+from sb3_vsimba.sweep.keeper import newest_checkpoint_steps
 from sb3_vsimba.sweep.state import DONE_FILE, LOG_FILE, RUN_FILE, read_json, run_status, status_table, write_json
 from sb3_vsimba.train import VSimbaExperimentManager, train
 from sb3_vsimba.vec_env import VecReturnScaling
@@ -328,48 +331,37 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @pytest.mark.slow
-def test_sigkilled_worker_and_run_are_retried_from_their_checkpoint(tmp_path, ray_tmpdir):
-    """SIGKILL of the Ray worker of a run, then of the retried train process: Ray retries each time, each retry
-    resumes from the newest checkpoint, and the final parameters equal those of the same `sb3-vsimba train` run
-    uninterrupted."""
+def test_a_sigkilled_worker_stops_its_run_with_a_checkpoint_and_a_sigkilled_train_is_retried(tmp_path, ray_tmpdir):
+    """SIGKILL of the Ray worker of a run: its keeper stops the train, which writes a checkpoint and exits 75 (the
+    run is preempted), and Ray's retry resumes from that checkpoint once the train has exited. SIGKILL of the
+    retried train then: the attempt fails and Ray retries it from the newest checkpoint. The run ends with every
+    evaluation once."""
     command, run = _tiny_sweep(tmp_path / "sweep", "--max-failures", "2")
     env = {**os.environ, **ONE_THREAD}
     sweep_process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    reference_args = ["-f", str(tmp_path / "reference"), "-tb", str(tmp_path / "reference_tb")]
-    reference = subprocess.Popen(
-        [sys.executable, "-m", "sb3_vsimba.cli", *run.command(1)[1:], *reference_args],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.STDOUT,
-    )
     _wait(lambda: _checkpoint_written(run, 125), sweep_process)
     first = read_json(run.folder / RUN_FILE)
     os.kill(first["worker_pid"], signal.SIGKILL)
-    _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=30)  # the train process died with its worker
-    _wait(lambda: read_json(run.folder / RUN_FILE)["attempts"] == 2 and _checkpoint_written(run, 250), sweep_process)
+    _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=60)  # the train stopped with a checkpoint
+    _wait(lambda: read_json(run.folder / RUN_FILE).get("attempts") == 2, sweep_process)
     second = read_json(run.folder / RUN_FILE)
-    assert second["start_steps"] == 125 and second["worker_pid"] != first["worker_pid"]
+    preempted_at = int(re.search(r"preempted by SIGTERM at step (\d+)", (run.folder / LOG_FILE).read_text())[1])
+    assert second["start_steps"] == preempted_at > 125 and second["worker_pid"] != first["worker_pid"]
+    assert second["preemptions"] == 1
+    _wait(lambda: newest_checkpoint_steps(run.run_dir) > preempted_at, sweep_process)
     os.kill(second["pid"], signal.SIGKILL)
     output, _ = sweep_process.communicate(timeout=600)
     assert sweep_process.returncode == 0, output
-    assert reference.wait(timeout=600) == 0
 
     state = read_json(run.folder / RUN_FILE)
-    assert state["attempts"] == 3 and state["start_steps"] == 250 and state["state"] == "done"
+    assert state["attempts"] == 3 and state["start_steps"] > preempted_at and state["state"] == "done"
     attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
     assert len(attempts) == 3 and "--resume" not in attempts[0]
     assert all(f"--resume {run.run_dir}" in attempt for attempt in attempts[1:])
-    name = "vsimba-dmc-cartpole-balance-v0.zip"
-    resumed = VSimbaSAC.load(run.run_dir / name)
-    uninterrupted = VSimbaSAC.load(tmp_path / "reference" / "vsimba_sac" / "vsimba-dmc-cartpole-balance-v0_1" / name)
-    assert resumed.num_timesteps == uninterrupted.num_timesteps == 300
-    assert resumed._n_updates == uninterrupted._n_updates
-    for (key, value), (other_key, other) in zip(
-        resumed.policy.state_dict().items(), uninterrupted.policy.state_dict().items(), strict=True
-    ):
-        assert key == other_key
-        th.testing.assert_close(value, other, rtol=0, atol=0, msg=key)
-    th.testing.assert_close(resumed.log_ent_coef, uninterrupted.log_ent_coef, rtol=0, atol=0)
+    assert "train was killed by SIGKILL" in attempts[1]
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
+    with np.load(run.run_dir / "evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [80, 160, 240])
     assert json.loads((run.folder / DONE_FILE).read_text())["attempts"] == 3
 
 
@@ -395,7 +387,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys
     sweep_process.send_signal(signal.SIGINT)
     output, _ = sweep_process.communicate(timeout=120)
     assert sweep_process.returncode == 1, output
-    assert "Stopped: the running runs keep their newest checkpoint" in output
+    assert "Stopped: the runs keep their newest checkpoint" in output
     assert "1 runs: 0 queued, 0 running, 0 done, 0 failed, 1 stopped" in output
     _wait(lambda: not _alive(pid), sweep_process, timeout=30)
     assert not (run.folder / DONE_FILE).exists() and _checkpoint_written(run, 125)
@@ -408,6 +400,96 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys
 
 
 # Preemption, interrupted runs, lost nodes, GPU shares.
+
+#: An environment variable that every process of a test's "job" inherits, as a cgroup holds a Slurm job's processes
+#: whatever their session or parent.
+JOB_MARK = "SB3_VSIMBA_TEST_JOB"
+
+
+def _job_processes(mark: str) -> dict[int, str]:
+    """The live processes of the job ``mark`` (:data:`JOB_MARK`), with their command lines."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        try:
+            environ = Path(f"/proc/{entry}/environ").read_bytes()
+            command = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError):
+            continue
+        if f"{JOB_MARK}={mark}".encode() in environ.split(b"\0") and _alive(int(entry)):
+            found[int(entry)] = command
+    return found
+
+
+def _preempt_the_job(mark: str, kill_wait: float = 30.0) -> tuple[dict[int, str], dict[int, str]]:
+    """Slurm's preemption of the job ``mark``: SIGTERM to every process of it, SIGKILL to those left after
+    ``kill_wait`` s (Slurm's default ``KillWait``); return the processes signalled and those killed."""
+    signalled = _job_processes(mark)
+    for pid in signalled:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + kill_wait
+    while _job_processes(mark) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    killed = _job_processes(mark)
+    for pid in killed:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    return signalled, killed
+
+
+@pytest.fixture
+def job_mark(request):
+    """The :data:`JOB_MARK` of the test's job; whatever of the job is left at the end is killed."""
+    mark = f"{os.getpid()}-{request.node.name}"
+    yield mark
+    for pid in _job_processes(mark):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
+def test_a_sigterm_to_every_process_of_the_job_checkpoints_the_run_and_the_rerun_resumes_from_it(
+    tmp_path, ray_tmpdir, job_mark, vec_env
+):
+    """A one-run sweep in its own session, as a Slurm job: SIGTERM to all its processes (the driver, Ray's, the
+    keeper, the train, its env workers) after the run's first checkpoint, SIGKILL 30 s later. The train writes a
+    checkpoint after the signal, every process exits inside the grace period, the run is `preempted` and the driver
+    exits 75; the same command again resumes from that checkpoint and ends with every evaluation once."""
+    storage = tmp_path / "sweep"
+    command, run = _tiny_sweep(storage, "--vec-env", vec_env)
+    env = {**os.environ, **ONE_THREAD, JOB_MARK: job_mark}
+    sweep_process = subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    _wait(lambda: _checkpoint_written(run, 125), sweep_process)
+    signal_time = time.time()
+    signalled, killed = _preempt_the_job(job_mark)
+    output, _ = sweep_process.communicate(timeout=60)
+    commands = list(signalled.values())
+    assert any("keeper.py" in c for c in commands) and any("sb3_vsimba.cli train" in c for c in commands)
+    assert any("raylet" in c for c in commands) and len(signalled) >= 8, commands
+    if vec_env == "subproc":  # the env worker: forked from the train, or from its forkserver
+        assert len([c for c in commands if "sb3_vsimba.cli train" in c or "multiprocessing" in c]) >= 2, commands
+    assert not killed, f"still alive {time.time() - signal_time:.0f} s after SIGTERM: {killed}"
+    assert sweep_process.returncode == 75, output
+    assert "1 runs: 0 queued, 0 running, 0 done, 0 failed, 1 preempted" in output, output
+    state = read_json(run.folder / RUN_FILE)
+    assert state["state"] == "preempted" and state["preemptions"] == 1 and state["keeper_pid"] is None
+    log = (run.folder / LOG_FILE).read_text()
+    preempted_at = int(re.search(r"preempted by SIGTERM at step (\d+)", log).group(1))
+    checkpoint = run.run_dir / "checkpoints" / f"checkpoint_{preempted_at}_steps"
+    assert preempted_at > 125 and (checkpoint / "manifest.json").stat().st_mtime > signal_time
+
+    rerun = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
+    assert len(attempts) == 2 and f"--resume {run.run_dir}" in attempts[1]
+    state = read_json(run.folder / RUN_FILE)
+    assert state["state"] == "done" and state["start_steps"] == preempted_at
+    assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
+    with np.load(run.run_dir / "evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [80, 160, 240])
 
 
 def test_storage_auto_plans_for_the_run_share_of_the_gpu(monkeypatch):
@@ -474,6 +556,53 @@ def test_an_interrupted_train_that_exits_0_is_retried_not_done(tmp_path, monkeyp
     assert not (run.folder / DONE_FILE).exists() and read_json(run.folder / RUN_FILE)["state"] == "queued"
 
 
+def test_preemptions_before_any_new_checkpoint_count_as_stalled_and_stop_the_requeue(tmp_path, monkeypatch):
+    """A train preempted in its set-up (before the preemption handlers exist) writes no checkpoint: each such
+    attempt counts one more stalled preemption in the run's state, and the driver fails the run at
+    --max-stalled-preemptions instead of submitting it for ever; a preemption with a new checkpoint resets it."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    run = _tiny_run(tmp_path / "sweep")
+    with ThreadPoolExecutor(1) as pool:
+        for stalled in (1, 2):
+            attempt = pool.submit(train_task, run.to_dict(), 1, 0.0)
+            deadline = time.monotonic() + 120
+            while read_json(run.folder / RUN_FILE).get("attempts") != stalled:
+                assert not attempt.done() and time.monotonic() < deadline, attempt.result()
+                time.sleep(0.01)
+            os.kill(read_json(run.folder / RUN_FILE)["pid"], signal.SIGTERM)  # during its imports
+            result = attempt.result(timeout=120)
+            assert result["preempted"] and result["stalled"] == stalled and result["resumed_from"] is None
+    state = read_json(run.folder / RUN_FILE)
+    assert state["state"] == "preempted" and state["preemptions"] == state["stalled"] == 2
+    assert state["keeper_pid"] is None and "train exited with status -15" in (run.folder / LOG_FILE).read_text()
+
+    class Ray:  # the driver's view of Ray: each task returns its outcome at once
+        def __init__(self, outcomes: dict[str, dict]) -> None:
+            self.outcomes = outcomes
+
+        def wait(self, refs: list, num_returns: int, timeout: float) -> tuple[list, list]:
+            return refs, []
+
+        def get(self, ref: str) -> dict:
+            return self.outcomes[ref]
+
+    other = _tiny_run(tmp_path / "other")
+    outcomes = {
+        "stalled": {"preempted": True, "stalled": 3, "attempt": 3},
+        "progressed": {"preempted": True, "stalled": 0, "attempt": 1},
+    }
+    pending = {"stalled": engine._Task(run, 3, 2), "progressed": engine._Task(other, 3, 0)}
+    submitted = []
+    stop = SimpleNamespace(received=None)
+    engine._drive(Ray(outcomes), pending, [run, other], 1e9, lambda r, n: submitted.append((r.key, n)), stop, 3)
+    assert submitted == [(other.key, 3)]
+    state = read_json(run.folder / RUN_FILE)
+    assert (
+        state["state"] == "failed" and "preempted 3 times in a row without writing a new checkpoint" in state["error"]
+    )
+    assert "--max-stalled-preemptions (3)" in state["error"]
+
+
 @pytest.mark.slow
 def test_a_preempted_run_is_requeued_without_counting_a_failure(tmp_path, ray_tmpdir, capsys):
     """SIGTERM to a run's train after its first checkpoint, with --max-failures 0: the train writes a checkpoint
@@ -507,8 +636,9 @@ def test_a_preempted_run_is_requeued_without_counting_a_failure(tmp_path, ray_tm
 @pytest.mark.slow
 def test_a_lost_node_restarts_its_run_on_the_other_node_from_its_checkpoint(tmp_path, ray_tmpdir):
     """A Ray cluster of a head (no CPUs: no run lands there) and two one-CPU nodes on this machine. The node that
-    runs the run is removed after the run's first checkpoint: the train process dies with it, Ray retries the task
-    on the other node, which resumes from that checkpoint, and the sweep finishes with each evaluation once."""
+    runs the run is removed after the run's first checkpoint, with the run's keeper and train (a lost machine's
+    processes die with it): Ray retries the task on the other node, which resumes from that checkpoint, and the sweep
+    finishes with each evaluation once."""
     from ray.cluster_utils import Cluster
 
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0}, enable_token_auth=False)
@@ -523,7 +653,10 @@ def test_a_lost_node_restarts_its_run_on_the_other_node_from_its_checkpoint(tmp_
         first = read_json(run.folder / RUN_FILE)
         (lost,) = [node for node in nodes if node.node_id == first["node_id"]]
         cluster.remove_node(lost, allow_graceful=False)
-        _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=60)  # the run died with its node
+        for pid in (first["keeper_pid"], first["pid"]):  # the processes a lost machine takes with it
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        _wait(lambda: not _alive(first["pid"]), sweep_process, timeout=60)
         output, _ = sweep_process.communicate(timeout=600)
     finally:
         cluster.shutdown()

@@ -11,6 +11,7 @@ they may also follow a ``--``.
 import argparse
 from collections.abc import Sequence
 
+from sb3_vsimba.checkpoints.preemption import PREEMPTED_EXIT_CODE
 from sb3_vsimba.sweep.engine import SweepResult, run_sweep
 from sb3_vsimba.sweep.grid import PAPER, VARIANTS
 from sb3_vsimba.sweep.state import status_table, sweep_status
@@ -45,6 +46,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--gpus-per-run", type=float, help="GPU share of a run, e.g. 0.25 (default: 1 if GPUs, else 0)")
     parser.add_argument("--memory-per-run", help="RAM of a run, e.g. 12G (default: replay estimate + 2 GiB)")
     parser.add_argument("--max-failures", type=int, default=3, help="retries of a run, each from its checkpoint")
+    parser.add_argument(
+        "--max-stalled-preemptions",
+        type=int,
+        default=3,
+        help="preemptions of a run in a row without a new checkpoint before it fails (default 3)",
+    )
     parser.add_argument("--status-interval", type=float, default=30.0, help="seconds between status tables")
     parser.add_argument("--dry-run", action="store_true", help="print the runs, commands and estimates; run nothing")
     parser.add_argument("--status", metavar="SWEEP_DIR", help="print the status table of a sweep and exit")
@@ -52,7 +59,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def sweep(argv: Sequence[str] | None = None) -> SweepResult | None:
-    """``sb3-vsimba sweep``; exits with status 1 when a run failed or Ctrl-C stopped the sweep.
+    """``sb3-vsimba sweep``; exits with status :data:`~sb3_vsimba.checkpoints.PREEMPTED_EXIT_CODE` (75) when
+    ``SIGTERM`` or ``SIGUSR1`` stopped it (its runs checkpointed: run it again, e.g. as the requeued job), and 1 when
+    a run failed or Ctrl-C stopped it.
 
     :param argv: command-line arguments (``sys.argv[1:]`` when ``None``)
     :return: what the sweep did (``None`` for ``--status``)
@@ -82,10 +91,13 @@ def sweep(argv: Sequence[str] | None = None) -> SweepResult | None:
         gpus_per_run=args.gpus_per_run,
         memory_per_run=args.memory_per_run,
         max_failures=args.max_failures,
+        max_stalled_preemptions=args.max_stalled_preemptions,
         dry_run=args.dry_run,
         status_interval=args.status_interval,
         argv=argv,
     )
+    if result.preempted:
+        raise SystemExit(PREEMPTED_EXIT_CODE)
     if result.failed or result.interrupted:
         raise SystemExit(1)
     return result

@@ -7,25 +7,33 @@ continues from the run's newest checkpoint through ``train --resume``. A preempt
 :data:`~sb3_vsimba.checkpoints.preemption.PREEMPTED_EXIT_CODE` after its checkpoint, or that ``SIGTERM`` /
 ``SIGUSR1`` killed before it could write one) is not a failure: its task returns, and the driver submits the run
 again with the retries it has left (Ray's and Slurm's convention: preemption does not count against
-``--max-failures``). A run is done only when its final model has reached the run's agent steps: rl-zoo saves
-the model of an interrupted ``train`` (``SIGINT``) and exits with status 0.
+``--max-failures``), unless it was preempted ``--max-stalled-preemptions`` times in a row without writing a new
+checkpoint. A run is done only when its final model has reached the run's agent steps: rl-zoo saves the model of
+an interrupted ``train`` (``SIGINT``) and exits with status 0.
 
-The train process gets the kernel's parent-death signal, so killing the Ray worker (or losing its node) also kills
-the run, and its own session, so the terminal's Ctrl-C reaches only the driver, which then cancels the tasks.
+Each ``train`` runs under a :mod:`~sb3_vsimba.sweep.keeper`, outside Ray's processes and in a session of its own:
+the death of its worker (or a cancelled task) makes it write a checkpoint and stop, a signal to the whole job
+reaches it and its env workers ignore it (:class:`~sb3_vsimba.env_util.SignalSafeSubprocVecEnv`), and the
+terminal's Ctrl-C reaches only the driver.
+
+The driver itself stops on ``SIGTERM`` / ``SIGUSR1`` as on Ctrl-C: it submits nothing more, stops the running
+tasks (their ``train`` processes write a checkpoint of their current step and exit), waits for them to record
+that, and exits with status :data:`PREEMPTED_EXIT_CODE` (Ctrl-C: status 1) after the status table. Run again, the
+same command resumes every run from its newest checkpoint.
 """
 
+import contextlib
 import json
 import math
 import os
 import platform
 import shlex
-import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +42,7 @@ from urllib.parse import urlparse
 
 from sb3_vsimba.buffers import GPU_SHARE_ENV
 from sb3_vsimba.checkpoints.preemption import PREEMPTED_EXIT_CODE, PREEMPTION_SIGNALS
+from sb3_vsimba.sweep import keeper
 from sb3_vsimba.sweep.grid import PROCESS_MARGIN, RunSpec, describe, format_bytes, parse_bytes, plan_runs
 from sb3_vsimba.sweep.state import (
     DONE_FILE,
@@ -43,7 +52,6 @@ from sb3_vsimba.sweep.state import (
     RunStatus,
     is_done,
     log_tail,
-    newest_checkpoint_steps,
     read_json,
     run_status,
     status_table,
@@ -63,18 +71,10 @@ THREAD_VARIABLES: tuple[str, ...] = (
 #: Object store of the embedded local Ray: the tasks pass only small dicts, the runs write to disk.
 LOCAL_OBJECT_STORE_BYTES = 128 * 2**20
 
-# Run by the train process before it becomes `python -m sb3_vsimba.cli train ...`: PR_SET_PDEATHSIG survives
-# execve, so the run dies with the Ray worker that started it (Linux; elsewhere the run outlives a killed worker).
-_LAUNCHER = """
-import ctypes, os, signal, sys
-try:
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
-except (AttributeError, OSError):
-    pass
-if os.getppid() != int(sys.argv[1]):
-    sys.exit(137)
-os.execv(sys.executable, [sys.executable, "-m", "sb3_vsimba.cli", "train", *sys.argv[2:]])
-"""
+#: The keeper script, run by path so that it starts without the package (see :mod:`sb3_vsimba.sweep.keeper`).
+KEEPER = keeper.__file__
+#: Seconds the driver waits for the runs it stops to write their checkpoints and record them.
+STOP_TIMEOUT = 300.0
 
 
 class RunFailed(RuntimeError):
@@ -107,19 +107,6 @@ def train_environment(threads: int, gpus: float) -> dict[str, str]:
     return env
 
 
-def saved_steps(model_path: Path) -> int | None:
-    """``num_timesteps`` of the SB3 model saved in ``model_path`` (``None``: no readable model there).
-
-    Read from the ``data`` entry of the zip, the JSON that SB3's ``save`` writes the counters into, so that nothing
-    of the model is unpickled or loaded.
-    """
-    try:
-        with zipfile.ZipFile(model_path) as archive:
-            return int(json.loads(archive.read("data"))["num_timesteps"])
-    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile):
-        return None
-
-
 def _node_id() -> str | None:
     """The Ray node this runs on (``None`` outside Ray: a direct call of :func:`train_task`)."""
     try:
@@ -130,78 +117,58 @@ def _node_id() -> str | None:
 
 
 def train_task(run: dict[str, Any], threads: int, gpus: float) -> dict[str, Any]:
-    """One attempt at a run (the body of its Ray task): ``train``, or ``train --resume`` from its newest checkpoint.
+    """One attempt at a run (the body of its Ray task): ``train``, or ``train --resume`` from its newest checkpoint,
+    run by a :mod:`~sb3_vsimba.sweep.keeper` that outlives this task, so that a signal to the whole job, or the
+    death of this worker, ends the ``train`` with a checkpoint instead of killing it.
 
     :param run: the run (:meth:`RunSpec.to_dict`)
     :param threads: torch / OpenMP / BLAS threads (its CPU share)
     :param gpus: its GPU share (0: CUDA devices are hidden from it), see :func:`train_environment`
-    :return: the attempt's number, the steps it resumed from and whether it was preempted (then the run is
-        ``preempted`` and not done: the driver submits it again)
+    :return: the attempt's number, the steps it resumed from, whether it was preempted (then the run is
+        ``preempted`` and not done: the driver submits it again) and its preemptions in a row without a new
+        checkpoint (``stalled``)
     :raises RunFailed: when ``train`` exits with an error, is killed, or ends before the run's agent steps, with its
         last log lines
     """
-    folder, run_dir = Path(run["folder"]), Path(run["run_dir"])
-    attempt = int(read_json(folder / RUN_FILE).get("attempts", 0)) + 1
-    resumed_from = newest_checkpoint_steps(run_dir)
-    args = [*run["train_args"], "--num-threads", str(threads)]
-    if resumed_from is not None:
-        args += ["--resume", str(run_dir)]
-    else:
-        # Killed before its first checkpoint: start again; rl-zoo would put a new run beside the partial one.
-        for path in (run_dir, folder / "tb"):
-            shutil.rmtree(path, ignore_errors=True)
+    folder = Path(run["folder"])
     folder.mkdir(parents=True, exist_ok=True)
-    with (folder / LOG_FILE).open("ab") as log:
-        header = f"\n=== attempt {attempt} on {platform.node()}, {time.ctime()}: sb3-vsimba train {shlex.join(args)}\n"
-        log.write(header.encode())
-        log.flush()
-        process = subprocess.Popen(
-            [sys.executable, "-c", _LAUNCHER, str(os.getpid()), *args],
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=train_environment(threads, gpus),
-            start_new_session=True,
-        )
-        update_state(
-            folder,
-            state="running",
-            attempts=attempt,
-            pid=process.pid,
-            worker_pid=os.getpid(),
-            host=platform.node(),
-            node_id=_node_id(),
-            started_at=time.time(),
-            start_steps=resumed_from or 0,
-            error=None,
-        )
-        try:
-            code = process.wait()
-        finally:
-            if process.poll() is None:
-                process.kill()
-                process.wait()
-    if code == PREEMPTED_EXIT_CODE or -code in PREEMPTION_SIGNALS:
-        preemptions = int(read_json(folder / RUN_FILE).get("preemptions", 0)) + 1
-        update_state(folder, state="preempted", preemptions=preemptions, error=None)
-        return {"attempt": attempt, "resumed_from": resumed_from, "preempted": True}
-    final_model = run_dir / f"{run_dir.name.rsplit('_', 1)[0]}.zip"
-    steps = saved_steps(final_model) if code == 0 else None
-    if code != 0 or steps is None or steps < run["n_timesteps"]:
-        reason = f"exited with code {code}" if code >= 0 else f"was killed by {signal.Signals(-code).name}"
-        if code == 0 and steps is None:
-            reason = f"ended without writing {final_model.name}"
-        elif code == 0:
-            reason = (
-                f"exited with code 0 at {steps} of {run['n_timesteps']} agent steps (an interrupted train saves its "
-                "model and exits 0)"
+    spec = {
+        "train_args": [*run["train_args"], "--num-threads", str(threads)],
+        "folder": str(folder),
+        "run_dir": run["run_dir"],
+        "n_timesteps": run["n_timesteps"],
+        "state_file": str(folder / RUN_FILE),
+        "log_file": str(folder / LOG_FILE),
+        "done_file": str(folder / DONE_FILE),
+        "state": {"worker_pid": os.getpid(), "node_id": _node_id()},
+    }
+    ours, theirs = socket.socketpair()
+    with ours:
+        with theirs:
+            keeper = subprocess.Popen(
+                [sys.executable, KEEPER, json.dumps(spec), str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+                env=train_environment(threads, gpus),
+                start_new_session=True,
             )
-        error = f"attempt {attempt}: train {reason}"
-        update_state(folder, state="queued", error=error)
-        raise RunFailed(error + "; its last lines:\n" + "\n".join(log_tail(folder)))
-    write_json(folder / DONE_FILE, {"finished_at": time.time(), "attempts": attempt, "host": platform.node()})
-    update_state(folder, state="done", error=None)
-    return {"attempt": attempt, "resumed_from": resumed_from, "preempted": False}
+        keeper.wait()  # it forks at once and goes on alone
+        # The outcome, or nothing if the keeper died. A cancellation (KeyboardInterrupt) or the worker's SIGTERM
+        # (SystemExit) closes the socket on the way out: the keeper then stops the train with a checkpoint.
+        reply = b"".join(iter(lambda: ours.recv(65536), b""))
+    try:
+        result = json.loads(reply)
+    except ValueError:
+        result = {"state": "queued", "error": "its keeper died before the train ended (killed with SIGKILL?)"}
+    if result["state"] == "queued":
+        update_state(folder, state="queued", error=result["error"])
+        raise RunFailed(result["error"] + "; its last lines:\n" + "\n".join(log_tail(folder)))
+    return {
+        "attempt": result["attempt"],
+        "resumed_from": result["resumed_from"],
+        "preempted": result["state"] == "preempted",
+        "stalled": result.get("stalled", 0),
+    }
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
@@ -273,6 +240,7 @@ class SweepResult:
     :param started: keys of the runs this invocation submitted (finished runs are skipped)
     :param statuses: the final status of every run
     :param interrupted: whether Ctrl-C stopped it
+    :param preempted: the preemption signal that stopped it (``None``: none did)
     """
 
     storage: Path
@@ -280,6 +248,7 @@ class SweepResult:
     started: list[str] = field(default_factory=list)
     statuses: list[RunStatus] = field(default_factory=list)
     interrupted: bool = False
+    preempted: str | None = None
 
     @property
     def failed(self) -> list[str]:
@@ -323,6 +292,7 @@ def run_sweep(
     gpus_per_run: float | None = None,
     memory_per_run: int | str | None = None,
     max_failures: int = 3,
+    max_stalled_preemptions: int = 3,
     dry_run: bool = False,
     status_interval: float = 30.0,
     argv: Sequence[str] | None = None,
@@ -345,6 +315,8 @@ def run_sweep(
     :param gpus_per_run: GPU share per run (0.25: four runs per GPU); ``None``: 1 when the cluster has GPUs, else 0
     :param memory_per_run: RAM per run (bytes or ``"12G"``); ``None``: the replay estimate plus a margin
     :param max_failures: retries of a run whose process or worker died, each from its newest checkpoint
+    :param max_stalled_preemptions: preemptions of a run in a row without a new checkpoint (a signal during its
+        set-up each time) after which it is failed instead of submitted again
     :param dry_run: print the grid, the commands and the estimates, and start nothing
     :param status_interval: seconds between two status tables while it runs
     :param argv: the command line, recorded in ``sweep.json``
@@ -355,6 +327,8 @@ def run_sweep(
             f"Need --cpus-per-run > 0, --gpus-per-run >= 0 and --max-failures >= 0, got {cpus_per_run}, "
             f"{gpus_per_run}, {max_failures}"
         )
+    if max_stalled_preemptions < 1:
+        raise ValueError(f"Need --max-stalled-preemptions >= 1, got {max_stalled_preemptions}")
     if gpus_per_run is not None and gpus_per_run > 1 and gpus_per_run != int(gpus_per_run):
         raise ValueError(f"--gpus-per-run above 1 must be a whole number (Ray's rule), got {gpus_per_run}")
     storage = Path(storage).resolve()
@@ -381,6 +355,7 @@ def run_sweep(
     ray = _ray()
     connect(address)
     pending: dict[Any, _Task] = {}
+    stop = _StopSignals()
     try:
         gpus = gpus_per_run if gpus_per_run is not None else float(ray.cluster_resources().get("GPU", 0) > 0)
         memories = {run.key: memory or run.replay_bytes + PROCESS_MARGIN for run in todo}
@@ -404,6 +379,7 @@ def run_sweep(
                 state="queued",
                 attempts=0,
                 preemptions=0,
+                stalled=0,
                 error=None,
             )
             submit(run, max_failures)
@@ -412,15 +388,22 @@ def run_sweep(
             f"Started {len(todo)} runs on Ray ({cpus_per_run:g} CPU, {gpus:g} GPU per run); status every "
             f"{status_interval:g} s, `sb3-vsimba sweep --status {storage}` from another shell"
         )
-        _drive(ray, pending, runs, status_interval, submit)
+        _drive(ray, pending, runs, status_interval, submit, stop, max_stalled_preemptions)
     except KeyboardInterrupt:
         result.interrupted = True
-        for ref, task in pending.items():
-            ray.cancel(ref, force=True)
-            if not is_done(task.run.folder):
-                update_state(task.run.folder, state="stopped")
-        print("\nStopped: the running runs keep their newest checkpoint; rerun the same command to continue them.")
+        print("\nStopping: the running runs write a checkpoint of their step (Ctrl-C again: stop waiting)")
+        _stop_runs(ray, pending, "stopped")
+        print("Stopped: the runs keep their newest checkpoint; rerun the same command to continue them.")
+    except _Preempted:
+        result.preempted = stop.received
+        print(f"\n{result.preempted}: the running runs write a checkpoint of their step and stop", flush=True)
+        _stop_runs(ray, pending, "preempted")
+        print(
+            f"Preempted: the runs keep their newest checkpoint; exit status {PREEMPTED_EXIT_CODE}. Rerun the same "
+            "command (a requeued job) to continue them."
+        )
     finally:
+        stop.restore()
         ray.shutdown()
     result.statuses = [run_status(run.to_dict()) for run in runs]
     print(status_table(result.statuses))
@@ -436,26 +419,103 @@ class _Task:
     attempts_before: int
 
 
+class _Preempted(Exception):
+    """A preemption signal reached the driver."""
+
+
+class _StopSignals:
+    """Records ``SIGTERM`` / ``SIGUSR1`` to the driver (Ray's handler would exit at once) until :meth:`restore`."""
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {signum: signal.signal(signum, self._handle) for signum in PREEMPTION_SIGNALS}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.received = self.received or signal.Signals(signum).name
+
+    def restore(self) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous = {}
+
+
+def _alive_here(state: dict[str, Any]) -> bool:
+    """Whether the keeper a run's state names still runs (``True`` when it runs on another host: not known)."""
+    pid = state.get("keeper_pid")
+    if pid is None:
+        return False
+    if state.get("host") != platform.node():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _stop_runs(ray: Any, pending: dict[Any, _Task], state: str, timeout: float = STOP_TIMEOUT) -> None:
+    """Cancel the tasks of ``pending`` (their keepers then stop the ``train`` processes with a checkpoint), wait up
+    to ``timeout`` s for the keepers to record the outcome (a Ctrl-C ends the wait), and mark the unfinished runs
+    ``state``."""
+    for ref in pending:
+        with contextlib.suppress(Exception):  # Ray may be stopping too (a signal to the whole job)
+            ray.cancel(ref, force=True)
+    folders = [task.run.folder for task in pending.values()]
+    deadline = time.monotonic() + timeout
+    try:
+        while any(_alive_here(read_json(folder / RUN_FILE)) for folder in folders) and time.monotonic() < deadline:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    for folder in folders:
+        if not is_done(folder) and read_json(folder / RUN_FILE).get("state") in ("running", "preempted"):
+            update_state(folder, state=state)
+
+
 def _drive(
     ray: Any,
     pending: dict[Any, _Task],
     runs: Sequence[RunSpec],
     interval: float,
     submit: Callable[[RunSpec, int], None],
+    stop: _StopSignals,
+    max_stalled: int,
 ) -> None:
-    """Wait for the tasks, record failures, submit preempted runs again with the retries they have left, and print
-    the status of the unfinished runs every ``interval`` s."""
+    """Wait for the tasks, record failures, submit preempted runs again with the retries they have left (failing
+    those preempted ``max_stalled`` times in a row without a new checkpoint), and print the status of the unfinished
+    runs every ``interval`` s; raise :class:`_Preempted` when ``stop`` receives a signal."""
     last = time.monotonic()
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=min(interval, 1.0))
+        if stop.received:
+            raise _Preempted
+        try:
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=min(interval, 1.0))
+        except Exception:
+            if stop.received:  # Ray stopped by the same signal
+                raise _Preempted from None
+            raise
         for ref in ready:
+            if stop.received:
+                raise _Preempted
             task = pending.pop(ref)
             try:
                 outcome = ray.get(ref)
             except Exception as error:  # any Ray error ends the run (its retries are spent)
                 update_state(task.run.folder, state="failed", error=_short_error(error))
                 continue
-            if outcome["preempted"]:
+            if outcome["preempted"] and outcome["stalled"] >= max_stalled:
+                update_state(
+                    task.run.folder,
+                    state="failed",
+                    error=f"preempted {outcome['stalled']} times in a row without writing a new checkpoint (the "
+                    "signal came before training each time; see its train.log): raise --max-stalled-preemptions "
+                    f"({max_stalled}) or run the sweep again",
+                )
+            elif outcome["preempted"]:
                 # The attempts of the task before its preempted one failed, each spending one of its retries.
                 failures = outcome["attempt"] - task.attempts_before - 1
                 submit(task.run, max(task.retries - failures, 0))

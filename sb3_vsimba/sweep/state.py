@@ -13,7 +13,6 @@ and a later ``--status`` read the same files::
         tb/                                            its tensorboard logs
 """
 
-import json
 import os
 import platform
 import re
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from sb3_vsimba.plots import SWEEP_RUN_FILE
+from sb3_vsimba.sweep.keeper import newest_checkpoint_steps, read_json, update_json, write_json  # noqa: F401 (re-exported)
 
 #: The grid of a sweep, in its storage folder.
 SWEEP_FILE = "sweep.json"
@@ -41,50 +41,17 @@ LOG_FILE = "train.log"
 #: (or was killed by one) and the run waits to be started again; not a failure.
 STATES: tuple[str, ...] = ("queued", "running", "done", "failed", "stopped", "preempted")
 
-_CHECKPOINT = re.compile(r"^checkpoint_(\d+)_steps$")
 _RESUMED_MONITOR = re.compile(r"^monitor_resumed_at_(\d+)$")
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` atomically (a reader never sees half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(json.dumps(data, indent=1))
-    os.replace(temporary, path)
-
-
-def read_json(path: Path) -> dict[str, Any]:
-    """The JSON object in ``path``, ``{}`` when there is none."""
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
 
 
 def update_state(folder: Path, **fields: Any) -> dict[str, Any]:
     """Merge ``fields`` into the run's state file and return the new state."""
-    state = {**read_json(folder / RUN_FILE), **fields}
-    write_json(folder / RUN_FILE, state)
-    return state
+    return update_json(folder / RUN_FILE, **fields)
 
 
 def is_done(folder: Path) -> bool:
     """Whether the run in ``folder`` has finished (its completion marker exists)."""
     return (folder / DONE_FILE).is_file()
-
-
-def newest_checkpoint_steps(run_dir: Path) -> int | None:
-    """Agent steps of the newest complete checkpoint in ``run_dir/checkpoints`` (``None``: there is none).
-
-    A checkpoint folder gets its name by a rename after all its files are written and fsync'ed
-    (:mod:`sb3_vsimba.checkpoints`), so a named folder with its manifest is complete.
-    """
-    steps = [
-        int(match.group(1))
-        for path in (run_dir / "checkpoints").glob("checkpoint_*_steps")
-        if (match := _CHECKPOINT.match(path.name)) and (path / "manifest.json").is_file()
-    ]
-    return max(steps, default=None)
 
 
 def log_tail(folder: Path, lines: int = 15) -> list[str]:

@@ -234,24 +234,6 @@ def feature_diversity(features: torch.Tensor, eps: float = 1e-8) -> float:
     return ((1.0 - mean_cos) / 2.0).clamp_min(0.0).item()
 
 
-def feature_spread(features: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """How far the features of a batch differ: the mean over feature dimensions of their standard deviation across
-    the batch, divided by the features' root mean square. 0 means every sample has the same features (the encoder
-    cannot tell the observations apart, e.g. gray frames behind a per-pixel channel LayerNorm); LayerNormed features
-    of unrelated frames give about 0.1 to 1. Scale-free, so one threshold fits any encoder width.
-
-    Not a test of blindness: static content that varies across the batch, or other inputs concatenated to the
-    features, give spread to an encoder that cannot see what moves. :func:`blind_pair_fraction` is that test. A
-    tensor, not a float (unlike the paper's metrics above), to log without a host synchronisation.
-
-    :param features: ``(B, D)`` features (extra trailing dims are flattened)
-    :param eps: floor of the root mean square
-    :return: the relative spread, a 0-d tensor
-    """
-    flat = features.detach().flatten(1).float()
-    return flat.std(dim=0, correction=0).mean() / flat.square().mean().sqrt().clamp_min(eps)
-
-
 #: Frames count as different when their root-mean-square pixel difference (pixels scaled to [0, 1]) exceeds this:
 #: one gray level.
 FRAME_DIFFERENCE = 1 / 255

@@ -33,6 +33,7 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -69,10 +70,10 @@ class RandomFrames(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, seed: int = 0, episode_length: int = 500):
-        self.observation_space = spaces.Box(0, 255, FRAME, np.uint8)
+    def __init__(self, seed: int = 0, episode_length: int = 500, frame: tuple[int, int, int] = FRAME):
+        self.observation_space = spaces.Box(0, 255, frame, np.uint8)
         self.action_space = spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
-        self.bank = np.random.default_rng(seed).integers(0, 256, (32, *FRAME), dtype=np.uint8)
+        self.bank = np.random.default_rng(seed).integers(0, 256, (32, *frame), dtype=np.uint8)
         self.episode_length = episode_length
         self._t = 0
 
@@ -89,26 +90,34 @@ class RandomFrames(gym.Env):
         return self._frame(), float(self.np_random.normal()), False, self._t >= self.episode_length, {}
 
 
-def frame_stack_env(seed: int) -> VecEnv:
-    return VecFrameStack(DummyVecEnv([lambda: RandomFrames(seed)]), N_STACK, channels_order="first")
+def frame_stack_env(seed: int, frame: tuple[int, int, int] = FRAME) -> VecEnv:
+    return VecFrameStack(DummyVecEnv([lambda: RandomFrames(seed, frame=frame)]), N_STACK, channels_order="first")
 
 
 def sb3_update(
-    model_class: type[SAC], policy: str | type, fill: int, device: th.device, seed: int, **kwargs
+    model_class: type[SAC],
+    policy: str | type,
+    fill: int,
+    device: th.device,
+    seed: int,
+    batch_size: int = BATCH_SIZE,
+    frame: tuple[int, int, int] = FRAME,
+    **kwargs: Any,
 ) -> tuple[SAC, Callable[[], None]]:
-    """A model whose replay buffer holds ``fill`` transitions, and its one-gradient-step update."""
+    """A model whose replay buffer holds ``fill`` transitions of ``N_STACK`` stacked frames of shape ``frame``, and its
+    one-gradient-step update on ``batch_size`` of them."""
     model = model_class(
         policy,
-        frame_stack_env(seed),
+        frame_stack_env(seed, frame),
         buffer_size=fill,
         learning_starts=fill,
-        batch_size=BATCH_SIZE,
+        batch_size=batch_size,
         device=device,
         seed=seed,
         **kwargs,
     )
     model.learn(fill)  # uniformly random actions only: fills the buffer, sets up the logger, no update yet
-    return model, lambda: model.train(gradient_steps=1, batch_size=BATCH_SIZE)
+    return model, lambda: model.train(gradient_steps=1, batch_size=batch_size)
 
 
 class BareVSimbaUpdate:

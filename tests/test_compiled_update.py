@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import csv
 import importlib.util
 import math
+import os
+import subprocess
+import sys
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -446,6 +450,33 @@ def load_benchmark(name: str) -> Any:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_gpu_check_runs_on_a_cpu(tmp_path):
+    """``benchmarks/gpu_check.sh --cpu``: every part of the device check, with tiny sizes, on the compiler's
+    ``aot_eager`` backend (inductor's code generation takes minutes here): a row per update mode and one for
+    ``learn()`` on the paper's cartpole, with consistent figures, and the table."""
+    env = {**os.environ, "PYTHON": sys.executable, "TORCH_COMPILE_OVERRIDE_BACKENDS": AOT_EAGER, "OMP_NUM_THREADS": "1"}
+    command = ["bash", str(REPO / "benchmarks" / "gpu_check.sh"), "--cpu", str(tmp_path)]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    rows = list(csv.DictReader((tmp_path / "gpu_check.csv").open()))
+    updates = {row["mode"]: row for row in rows if row["part"] == "updates"}
+    assert list(updates) == ["eager", 'compile="update"', "compile=True"]
+    for mode, row in updates.items():
+        assert float(row["updates_per_s"]) == pytest.approx(1e3 / float(row["ms_per_update"]), rel=1e-3), mode
+        assert row["obs_shape"] == "(9, 16, 16)" and row["batch"] == "8"
+    assert float(updates['compile="update"']["regions"]) == 1 <= float(updates["compile=True"]["regions"])
+    assert float(updates['compile="update"']["aten_outside"]) <= 50 < float(updates["eager"]["aten_outside"])
+    (learned,) = [row for row in rows if row["part"] == "learn"]
+    env_steps = float(learned["env_steps_per_s"])
+    assert env_steps == pytest.approx(2 * float(learned["agent_steps_per_s"]), rel=1e-3)  # action repeat 2
+    assert float(learned["hours_per_1M_env_steps"]) == pytest.approx(1e6 / env_steps / 3600, rel=1e-3)
+    assert (
+        learned["paper_hours"] == "4.8" and "cartpole-swingup" in learned["mode"] and "compile=False" in learned["mode"]
+    )
+    table = (tmp_path / "gpu_check.md").read_text()
+    assert table in result.stdout and table.count("\n| updates |") == 3 and "\n| learn |" in table
 
 
 @pytest.mark.slow

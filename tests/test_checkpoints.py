@@ -551,7 +551,9 @@ def test_size_estimate_bounds_the_real_checkpoint(tmp_path):
 
 def test_disk_preflight_refuses_before_the_first_checkpoint_with_the_numbers(tmp_path, monkeypatch):
     model = make_model(make_env())
-    size = checkpoint_size(model).total
+    estimate = checkpoint_size(model)
+    # The chunks' parity files: 1 / PARITY_GROUP of the rows, and about as much again (checkpoints.store).
+    size = estimate.model + int(estimate.replay_buffer * (1 + 2 / ckpt.store.PARITY_GROUP))
     usage = shutil.disk_usage(tmp_path)
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage._replace(free=2 * size))
     with pytest.raises(InsufficientDiskSpaceError) as error:

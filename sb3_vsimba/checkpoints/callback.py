@@ -195,9 +195,17 @@ class ResumableCheckpointCallback(BaseCallback):
         # Chunks of a killed writer, which no manifest names.
         self._store.collect_garbage([checkpoint.manifest for checkpoint in find_checkpoints(self.save_path)])
         if self.check_disk:
-            check_disk_space(self.save_path, self.model, self.keep_last + 1)
+            check_disk_space(self.save_path, self.model, self.keep_last + 1, replay_factor=self._replay_factor())
         self._sequence = next_sequence(self.save_path)
         self.preemption.install()
+
+    def _replay_factor(self) -> float:
+        """Bytes on disk per byte of the replay buffer: with chunks, their parity (1 / PARITY_GROUP of the rows, and
+        about as much for the small arrays and the groups kept whole while one of their chunks is named)."""
+        buffer = getattr(self.model, "replay_buffer", None)
+        if self.incremental and buffer is not None and store.buffer_rings(buffer) is not None:
+            return 1.0 + 2.0 / store.PARITY_GROUP
+        return 1.0
 
     def _refuse_another_runs_folder(self, steps: int) -> None:
         """Raise :class:`CheckpointFolderInUseError` when a new run at ``steps`` starts on a folder holding
@@ -261,7 +269,8 @@ class ResumableCheckpointCallback(BaseCallback):
         check_finite(model)
         buffer = getattr(model, "replay_buffer", None)
         if self.check_disk and self.incremental and buffer is not None and store.buffer_rings(buffer) is not None:
-            check_disk_space(self.save_path, model, 1, rotation_frees=False)  # at most every row once more
+            # At most every row once more, with its parity.
+            check_disk_space(self.save_path, model, 1, rotation_frees=False, replay_factor=self._replay_factor())
         elif self.check_disk:
             check_disk_space(self.save_path, model, 1 + min(self.keep_last, len(find_checkpoints(self.save_path))))
         if self._last_dones is not None:

@@ -161,7 +161,11 @@ class CheckpointFolderInUseError(UsageError, FileExistsError):
 
 
 def check_disk_space(
-    save_path: str | os.PathLike, model: BaseAlgorithm, n_checkpoints: int, rotation_frees: bool = True
+    save_path: str | os.PathLike,
+    model: BaseAlgorithm,
+    n_checkpoints: int,
+    rotation_frees: bool = True,
+    replay_factor: float = 1.0,
 ) -> CheckpointSize:
     """Raise :class:`InsufficientDiskSpaceError` unless ``n_checkpoints`` checkpoints of ``model`` fit.
 
@@ -171,10 +175,12 @@ def check_disk_space(
     :param rotation_frees: count the complete checkpoints already in ``save_path`` (their files and chunks) as
         space that the rotation gives back; ``False`` for the next incremental checkpoint, which writes at most one
         checkpoint's size while the chunks it shares stay
+    :param replay_factor: bytes written per byte of the replay buffer (more than 1 with the chunks' parity files)
     :return: the estimate of one checkpoint's size
     """
     os.makedirs(save_path, exist_ok=True)
     size = checkpoint_size(model)
+    size = size._replace(replay_buffer=int(size.replay_buffer * replay_factor))
     checkpoints = find_checkpoints(save_path) if rotation_frees else []
     chunks = {name: nbytes for c in checkpoints for name, (nbytes, _) in c.manifest.get("chunks", {}).items()}
     existing = sum(sum(c.manifest["files"].values()) for c in checkpoints) + sum(chunks.values())  # each chunk once

@@ -60,7 +60,7 @@ from sb3_vsimba.buffers import FrameStackReplayBuffer, PickledFrames
 from sb3_vsimba.checkpoints.layout import _fsync
 
 CHUNK_DIR = "replay_chunks"
-#: New chunks of one array per parity file.
+#: New chunks of one array per parity file (0: no parity files, as checkpoints of layout 2 had none).
 PARITY_GROUP = 8
 #: Smallest chunk file, but for an array's last one: fewer rows than this go into one chunk, with a parity as large.
 MIN_CHUNK_BYTES = 2**16
@@ -304,6 +304,8 @@ class _ParityGroups:
 
     def add(self, ring: str, name: str, data: memoryview) -> None:
         """Fold the new chunk ``name`` of array ``ring`` into its group's parity."""
+        if self.size <= 0:
+            return
         values = np.frombuffer(data, dtype=np.uint8)
         members, parity = self._open.get(ring, ([], np.zeros(0, dtype=np.uint8)))
         if values.size > parity.size:
@@ -588,7 +590,7 @@ class ReplayStore:
             row_bytes = max(1, int(np.prod(ring["shape"][1:], dtype=np.int64)) * np.dtype(ring["dtype"]).itemsize)
             # At least PARITY_GROUP chunks where the rows allow (chunks of MIN_CHUNK_BYTES or more), so that the
             # parity, as large as a group's largest chunk, costs 1 / PARITY_GROUP of the rows.
-            striped = max(-(-rows[piece.ring] // PARITY_GROUP), MIN_CHUNK_BYTES // row_bytes)
+            striped = max(-(-rows[piece.ring] // max(PARITY_GROUP, 1)), MIN_CHUNK_BYTES // row_bytes)
             step = max(1, min(CHUNK_BYTES // row_bytes, striped))
             for start in range(piece.start, piece.stop, step):
                 per_ring.setdefault(piece.ring, []).append((index, piece, start, min(piece.stop, start + step)))

@@ -1,7 +1,9 @@
 """Build the paper's training VecEnv for a V-Simba id, and the discount heuristic (docs/recipe.md, Environment
 pipeline and Discount heuristic)."""
 
+import atexit
 import signal
+import weakref
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from functools import partial
@@ -54,6 +56,8 @@ class SignalSafeSubprocVecEnv(SubprocVecEnv):
     leave the decision to the training process and end when it closes them, or when it dies (their pipe closes).
     The signals are held back while the workers start and ignored from the first line they run; a worker forked by
     a ``forkserver`` started before, without them held back, can still die on a signal in its first milliseconds.
+    An env still open when the interpreter exits is closed then (multiprocessing would end its workers with
+    ``SIGTERM``, which they ignore).
     ``make_vsimba_env`` and ``sb3-vsimba train --vec-env subproc`` use it for ``SubprocVecEnv``.
 
     :param env_fns: the env factories, one per worker
@@ -63,6 +67,27 @@ class SignalSafeSubprocVecEnv(SubprocVecEnv):
     def __init__(self, env_fns: list[Callable[[], gym.Env]], start_method: str | None = None) -> None:
         with _blocked(WORKER_IGNORED_SIGNALS):
             super().__init__([_IgnoringSignals(env_fn) for env_fn in env_fns], start_method)
+        if not _OPEN.registered:
+            # Registered after multiprocessing's own exit handler, so it runs first: that handler ends the daemonic
+            # workers with SIGTERM, which these ignore, and would then wait for them for ever.
+            atexit.register(_close_at_exit)
+            _OPEN.registered = True
+        _OPEN.add(self)
+
+
+class _OpenEnvs(weakref.WeakSet):
+    """The :class:`SignalSafeSubprocVecEnv` objects alive, closed at the interpreter's exit if still open."""
+
+    registered = False
+
+
+_OPEN = _OpenEnvs()
+
+
+def _close_at_exit() -> None:
+    for venv in list(_OPEN):
+        if not venv.closed:
+            venv.close()
 
 
 def heuristic_discount(episode_length: int) -> float:

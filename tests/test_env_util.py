@@ -1,12 +1,18 @@
 """make_vsimba_env's wrapper stack on real envs, and the discount heuristic against its formula."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from sb3_vsimba.env_util import VSimbaEnv, heuristic_discount, make_vsimba_env
+from sb3_vsimba.env_util import SignalSafeSubprocVecEnv, VSimbaEnv, heuristic_discount, make_vsimba_env
 from sb3_vsimba.envs import SUITES
 from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
 
@@ -120,5 +126,48 @@ def test_subprocess_envs_render_the_same_pixels_in_parallel():
         np.testing.assert_array_equal(parallel_step[0], local_step[0])
         # DummyVecEnv buffers rewards as float32, SubprocVecEnv as float64: equal up to float32 rounding
         np.testing.assert_allclose(parallel_step[1], local_step[1], rtol=1e-6)
+    assert isinstance(parallel.unwrapped, SignalSafeSubprocVecEnv)  # what SubprocVecEnv becomes here
     parallel.close()
     local.close()
+
+
+def _pendulums(cls: type[SubprocVecEnv]) -> SubprocVecEnv:
+    return cls([lambda: gym.make("Pendulum-v1") for _ in range(2)])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGUSR1, signal.SIGINT], ids=lambda s: s.name)
+def test_signal_safe_workers_survive_the_job_wide_signals_that_kill_sb3_s_workers(signum):
+    """A scheduler signals every process of a job: SB3's SubprocVecEnv workers die of it (the trainer then fails at
+    its next step), SignalSafeSubprocVecEnv's ignore it and step on until the trainer closes them."""
+    for cls, survives in ((SubprocVecEnv, False), (SignalSafeSubprocVecEnv, True)):
+        venv = _pendulums(cls)
+        venv.seed(0)
+        venv.reset()
+        for process in venv.processes:
+            os.kill(process.pid, signum)
+        deadline = time.monotonic() + (1 if survives else 30)
+        while time.monotonic() < deadline and all(process.is_alive() for process in venv.processes):
+            time.sleep(0.05)
+        assert all(process.is_alive() for process in venv.processes) == survives, cls.__name__
+        if survives:
+            observations, *_ = venv.step(np.zeros((2, 1), dtype=np.float32))
+            assert observations.shape == (2, 3)
+            venv.close()
+            assert not any(process.is_alive() for process in venv.processes)
+        else:
+            for process in venv.processes:
+                process.join()
+
+
+def test_an_open_signal_safe_env_does_not_hang_the_interpreter_s_exit():
+    """At exit multiprocessing ends the daemonic workers with SIGTERM and waits for them, which these ignore: the
+    env is closed before that."""
+    script = (
+        "import gymnasium as gym\n"
+        "from sb3_vsimba.env_util import SignalSafeSubprocVecEnv\n"
+        "venv = SignalSafeSubprocVecEnv([lambda: gym.make('Pendulum-v1')])\n"
+        "venv.reset()\n"
+        "print('open', flush=True)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout == "open\n", done.stderr

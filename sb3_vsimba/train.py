@@ -14,7 +14,8 @@ Every rl-zoo3 flag works (``--env``, ``--seed``, ``-n``, ``--eval-freq``, ``--ev
   :data:`LONG_RUN_STEPS` agent steps or more: ``--checkpoint-freq N`` (agent steps; 0 turns them off),
   ``--keep-checkpoints K`` (default 2), ``--checkpoint-folder DIR`` (another folder; one run's checkpoints per
   folder); ``--resume RUN_DIR`` continues the run in ``RUN_DIR`` (a folder ``<log-folder>/<algo>/<env>_<n>``) from
-  its newest complete checkpoint (in ``--checkpoint-folder`` when given), given the run's own command line;
+  its newest complete checkpoint (in ``--checkpoint-folder`` when given), given the run's own command line, and
+  ``--without-replay`` continues it without the replay buffer when every checkpoint's replay is damaged;
 - ``--vec-env subproc`` envs ignore the preemption signals (:class:`~sb3_vsimba.env_util.SignalSafeSubprocVecEnv`),
   so that a signal to the whole job ends the run with a checkpoint.
 
@@ -164,6 +165,7 @@ class VSimbaExperimentManager(ExperimentManager):
         keep_checkpoints: int = 2,
         checkpoint_folder: str | None = None,
         resume: str | None = None,
+        without_replay: bool = False,
         overlap_env: bool | None = None,
         **kwargs: Any,
     ) -> None:
@@ -173,6 +175,8 @@ class VSimbaExperimentManager(ExperimentManager):
             for runs of :data:`LONG_RUN_STEPS` steps or more, else none; 0: none
         :param keep_checkpoints: checkpoints kept
         :param checkpoint_folder: the folder of the checkpoints (``None``: ``<run>/checkpoints``)
+        :param without_replay: with ``resume``, load the checkpoint without its replay buffer and refill it with
+            random steps (:func:`~sb3_vsimba.checkpoints.load_checkpoint`): when every checkpoint's replay is damaged
         :param resume: a run folder to continue from its newest complete checkpoint, instead of a new run
         :param overlap_env: ``VSimbaSAC(overlap_env=...)`` forced on or off; ``None``: ``VSimbaSAC``'s default,
             ``"auto"``, which overlaps with ``--vec-env subproc`` (docs/guide/speed.md)
@@ -192,11 +196,14 @@ class VSimbaExperimentManager(ExperimentManager):
         self.overlap_env = overlap_env
         self._resume_from: Checkpoint | None = None
         self._resume_state: dict[str, Any] | None = None
+        self.without_replay = without_replay
+        if without_replay and resume is None:
+            raise InvalidValueError("--without-replay goes with --resume RUN_DIR (the run to continue)")
         if resume is not None:
             if self.continue_training:
                 raise InvalidValueError("Pass either --resume RUN_DIR (a checkpointed run) or -i MODEL.zip, not both")
             try:
-                checkpoint = latest_checkpoint(checkpoint_folder or Path(resume) / "checkpoints")
+                checkpoint = latest_checkpoint(checkpoint_folder or Path(resume) / "checkpoints", not without_replay)
             except FileNotFoundError as error:  # no such run folder, or no complete checkpoint in it
                 raise InputNotFoundError(f"--resume {resume}: {error}") from error
             self.save_path = str(resume)
@@ -366,9 +373,17 @@ class VSimbaExperimentManager(ExperimentManager):
         if self._resume_from is None:
             return super()._load_pretrained_agent(hyperparams, env)
         print(f"Resuming from {self._resume_from.path}")
-        model, self._resume_state = load_checkpoint(
-            self._resume_from.path, env, callback=self.callbacks, device=self.device, algorithm=ALGOS[self.algo]
-        )
+        try:
+            model, self._resume_state = load_checkpoint(
+                self._resume_from.path,
+                env,
+                callback=self.callbacks,
+                device=self.device,
+                algorithm=ALGOS[self.algo],
+                without_replay=self.without_replay,
+            )
+        except FileNotFoundError as error:  # every checkpoint damaged
+            raise InputNotFoundError(f"--resume {self.save_path}: {error}") from error
         return model
 
     def learn(self, model: BaseAlgorithm) -> None:
@@ -466,6 +481,12 @@ def train(argv: Sequence[str] | None = None) -> None:
         "--checkpoint-folder", help="folder of the checkpoints, one run's per folder (default: RUN_DIR/checkpoints)"
     )
     ours.add_argument("--resume", help="run folder to continue from its newest complete checkpoint")
+    ours.add_argument(
+        "--without-replay",
+        action="store_true",
+        help="with --resume: start from an empty replay buffer, refilled with random steps (every checkpoint's replay "
+        "damaged)",
+    )
     ours.add_argument(
         "--overlap-env",
         action=argparse.BooleanOptionalAction,

@@ -18,7 +18,18 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
-from test_checkpoints import StopAt, assert_same, buffer_data, evaluations, make_env, make_model, snapshot, train_run
+from test_checkpoints import (
+    EVAL_FREQ,
+    StopAt,
+    assert_same,
+    buffer_data,
+    evaluations,
+    make_callbacks,
+    make_env,
+    make_model,
+    snapshot,
+    train_run,
+)
 
 from sb3_vsimba.buffers import MemoryEfficientNStepReplayBuffer
 from sb3_vsimba.checkpoints import (
@@ -30,6 +41,7 @@ from sb3_vsimba.checkpoints import (
     latest_checkpoint,
     load_checkpoint,
     read_replay_buffer,
+    resume_callbacks,
     store,
 )
 
@@ -390,3 +402,38 @@ def test_learn_twice_with_reset_num_timesteps_stores_the_live_sb3_buffer_in_ever
     assert kept[-1].sequence > kept[0].sequence
     for checkpoint in kept:
         assert_same(buffer_data(read_replay_buffer(checkpoint.path)), buffer_data(pickled(tmp_path, checkpoint)))
+
+
+def test_a_replay_damaged_beyond_repair_in_every_checkpoint_resumes_without_it(tmp_path):
+    """Every file of a parity group that both kept checkpoints name damaged: no checkpoint can be read and the error
+    names the way on, --without-replay; without the replay the newest one resumes with everything else restored, an
+    empty buffer refilled by learning_starts random steps, and the run goes on to its end with each evaluation
+    once."""
+    total, crash = 170, 150
+    train_run(tmp_path / "run", total, stop_at=crash)
+    folder = tmp_path / "run" / "checkpoints"
+    *_, previous, newest = find_checkpoints(folder)
+    group = next(g for g in sorted(set(newest.manifest["parity"]) & set(previous.manifest["parity"])) if "frames" in g)
+    for name in (group, *newest.manifest["parity"][group]):
+        _flip(folder / name, 0, 64)
+    with (
+        pytest.warns(UserWarning, match="parity group cannot rebuild"),
+        pytest.raises(FileNotFoundError, match=r"--resume RUN_DIR --without-replay"),
+    ):
+        load_checkpoint(folder, make_env())
+
+    callbacks = make_callbacks(tmp_path / "run")
+    with pytest.warns(UserWarning, match=r"without its replay buffer: the \d+ transitions it held are lost"):
+        model, state = load_checkpoint(folder, make_env(), callback=callbacks, without_replay=True)
+    saved = make_model(make_env()).load(newest.path / "model.zip")
+    assert model.num_timesteps == newest.num_timesteps == state["num_timesteps"]
+    assert_same(model.get_parameters(), saved.get_parameters())
+    assert model.replay_buffer.size() == 0 and model.learning_starts == newest.num_timesteps + 30
+    updates = model._n_updates
+    model.learn(
+        total - model.num_timesteps,
+        callback=resume_callbacks(callbacks, model.num_timesteps, state["tensorboard_dirs"]),
+        reset_num_timesteps=False,
+    )
+    assert model.num_timesteps == total and model._n_updates == updates + total - (newest.num_timesteps + 30)
+    assert list(evaluations(tmp_path / "run")["timesteps"]) == list(range(EVAL_FREQ, total + 1, EVAL_FREQ))

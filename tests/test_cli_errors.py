@@ -73,12 +73,22 @@ def test_a_user_error_is_one_line_and_status_2(tmp_path, args, fragments):
         (["train", "--env", "Pendulm-v1"], ["Unknown gymnasium env id 'Pendulm-v1'", "Did you mean: Pendulum-v1"]),
         (["train", "--env", ENV_ID, "--keep-checkpoints", "0"], ["--keep-checkpoints: expected an int >= 1"]),
         (["train", "--env", ENV_ID, "--resume", "nothing"], ["--resume nothing: "]),
+        (["train", "--env", ENV_ID, "--without-replay"], ["--without-replay goes with --resume RUN_DIR"]),
         (["fly"], ["invalid choice: 'fly'", "`sb3-vsimba -h`"]),
         (["enjoy", "--env", ENV_ID, "-f", "nothing"], ["train first"]),
         (["enjoy", "--env", ENV_ID, "-n", "0"], ["--n-episodes must be at least 1"]),
         (["plot", "missing", "--out", "figures"], ["missing is not a folder"]),
     ],
-    ids=["unknown-gym-id", "bad-value", "no-run-to-resume", "no-command", "never-trained", "no-episodes", "no-logs"],
+    ids=[
+        "unknown-gym-id",
+        "bad-value",
+        "no-run-to-resume",
+        "no-replay-without-resume",
+        "no-command",
+        "never-trained",
+        "no-episodes",
+        "no-logs",
+    ],
 )
 def test_more_user_errors_in_process(tmp_path, monkeypatch, capsys, args, fragments):
     # The same handler as above, without the cost of a process per case.

@@ -206,12 +206,12 @@ def _file_problem(file: Path, size: int) -> str:
     return "" if actual == size else f"has {actual} bytes, {MANIFEST} says {size}"
 
 
-def _check_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
+def _check_manifest(path: Path, replay: bool = True) -> tuple[dict[str, Any] | None, str]:
     """The manifest of a checkpoint folder if it is complete, else ``None`` and what is wrong.
 
     Complete: every listed file present with its size, and every replay chunk too, except at most one file of each
-    parity group (:mod:`sb3_vsimba.checkpoints.store`), which the others rebuild when it is read. Checksums are
-    verified when the files are read.
+    parity group (:mod:`sb3_vsimba.checkpoints.store`), which the others rebuild when it is read; with
+    ``replay=False`` the chunks are not looked at. Checksums are verified when the files are read.
     """
     try:
         manifest = json.loads((path / MANIFEST).read_text())
@@ -227,6 +227,8 @@ def _check_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
         problem = _file_problem(file, size)
         if problem:
             return None, f"{name} {problem}"
+    if not replay:
+        return manifest, ""
     bad = {name: problem for name, (file, size) in chunks.items() if (problem := _file_problem(file, size))}
     if bad:
         group_of = {name: group for group in groups.values() for name in group}
@@ -252,7 +254,7 @@ def _checkpoint_folders(root: Path) -> Iterator[tuple[Path, int]]:
             yield path, int(match.group(1))
 
 
-def find_checkpoints(save_path: str | os.PathLike, warn: bool = True) -> list[Checkpoint]:
+def find_checkpoints(save_path: str | os.PathLike, warn: bool = True, replay: bool = True) -> list[Checkpoint]:
     """The complete checkpoints in ``save_path`` in the order they were written, the newest last (checkpoints of
     layouts before version 3, which do not record it, first, by steps); incomplete ones are skipped, with a warning
     when ``warn``.
@@ -262,11 +264,13 @@ def find_checkpoints(save_path: str | os.PathLike, warn: bool = True) -> list[Ch
 
     :param save_path: the folder given to :class:`ResumableCheckpointCallback`
     :param warn: warn about each incomplete one
+    :param replay: count a checkpoint whose replay chunks are missing as incomplete (``False``: for a resume
+        without the replay)
     :return: the checkpoints
     """
     checkpoints = []
     for path, steps in _checkpoint_folders(Path(save_path)):
-        manifest, problem = _check_manifest(path)
+        manifest, problem = _check_manifest(path, replay)
         if manifest is None:
             if warn:
                 warnings.warn(f"Skipping the incomplete or damaged checkpoint {path}: {problem}", stacklevel=2)
@@ -287,19 +291,20 @@ def next_sequence(save_path: str | os.PathLike) -> int:
     return highest + 1
 
 
-def latest_checkpoint(path: str | os.PathLike) -> Checkpoint:
+def latest_checkpoint(path: str | os.PathLike, replay: bool = True) -> Checkpoint:
     """The newest complete checkpoint in ``path``, or ``path`` itself if it is a checkpoint folder.
 
     :param path: a checkpoint folder or the folder holding them
+    :param replay: see :func:`find_checkpoints`
     :return: the checkpoint
     """
     path = Path(path)
     if CHECKPOINT_PATTERN.match(path.name):
-        manifest, problem = _check_manifest(path)
+        manifest, problem = _check_manifest(path, replay)
         if manifest is None:
             raise FileNotFoundError(f"{path} is not a complete checkpoint: {problem}")
         return Checkpoint(path, int(CHECKPOINT_PATTERN.match(path.name).group(1)), manifest)  # type: ignore[union-attr]
-    checkpoints = find_checkpoints(path)
+    checkpoints = find_checkpoints(path, replay=replay)
     if not checkpoints:
         contents = sorted(p.name for p in path.iterdir()) if path.is_dir() else "it does not exist"
         raise FileNotFoundError(

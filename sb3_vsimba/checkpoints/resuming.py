@@ -86,15 +86,23 @@ def load_checkpoint(
     device: th.device | str = "auto",
     algorithm: type[BaseAlgorithm] | None = None,
     custom_objects: dict[str, Any] | None = None,
+    without_replay: bool = False,
 ) -> tuple[BaseAlgorithm, dict[str, Any]]:
     """Restore a run from a checkpoint without training: the model with its replay buffer, reward-scaling
     statistics, restarted episodes and RNG states, and the states of ``callback``. Call ``learn()`` next with
     ``reset_num_timesteps=False`` and the same ``callback`` (:func:`resume` does), without drawing random numbers
     in between, or the continuation is not exact.
 
-    Every file and replay chunk is checked against its size and SHA-256 checksum in the manifest as it is read. A
-    checkpoint that fails (a missing chunk, a block damaged at the same size) is skipped with a warning naming it
-    and the file, and the previous complete one is loaded; with none left, ``FileNotFoundError`` names the folder.
+    Every file and replay chunk is checked against its size and SHA-256 checksum in the manifest as it is read; a
+    damaged chunk is rebuilt from its parity group. A checkpoint that fails (two damaged files of a parity group, a
+    damaged model or state file) is skipped with a warning naming it and the file, and the one written before it is
+    loaded; with none left, ``FileNotFoundError`` names the folder.
+
+    ``without_replay=True`` is the way on when the replay of every checkpoint is damaged beyond repair: the newest
+    checkpoint whose other files are intact is loaded without reading its replay, and the model starts with an
+    empty buffer. Its ``learning_starts`` moves on by ``num_timesteps``, so the buffer is refilled with
+    ``learning_starts`` uniformly random steps before the updates go on; a warning says how many transitions were
+    lost. Everything else is restored (networks, optimisers, reward scaler, counters, evaluations).
 
     :param path: a checkpoint folder (then the older ones beside it are the fall-backs), or the folder of a
         :class:`ResumableCheckpointCallback` (its newest one)
@@ -103,12 +111,13 @@ def load_checkpoint(
     :param device: torch device of the model
     :param algorithm: the model class; ``None``: the one recorded in the checkpoint
     :param custom_objects: passed to ``load`` (objects to replace when unpickling)
+    :param without_replay: leave the replay buffer out (above)
     :return: the model and the checkpoint's saved state (``num_timesteps``, ``total_timesteps``, ...)
     """
     skipped = []
-    for checkpoint in _candidates(Path(path)):
+    for checkpoint in _candidates(Path(path), replay=not without_replay):
         try:
-            return _load(checkpoint, env, callback, device, algorithm, custom_objects)
+            return _load(checkpoint, env, callback, device, algorithm, custom_objects, without_replay)
         except CorruptCheckpointError as error:
             warnings.warn(
                 f"Skipping the damaged checkpoint {checkpoint.path}: {error.file} {error.reason}; trying the "
@@ -117,19 +126,20 @@ def load_checkpoint(
             )
             skipped.append(f"{checkpoint.path.name}: {error.file} {error.reason}")
     folder = Path(path) if not CHECKPOINT_PATTERN.match(Path(path).name) else Path(path).parent
+    way_on = "" if without_replay else ", resume without the replay buffer (`--resume RUN_DIR --without-replay`)"
     raise FileNotFoundError(
         f"No intact checkpoint in {folder}: every complete one is damaged ({'; '.join(skipped)}). Restore the "
-        "folder from a copy, or start the run again without --resume."
+        f"folder from a copy{way_on}, or start the run again without --resume."
     )
 
 
-def _candidates(path: Path) -> list[Checkpoint]:
+def _candidates(path: Path, replay: bool = True) -> list[Checkpoint]:
     """The checkpoints to try, newest first: ``path`` (a checkpoint folder) and those written before it beside it,
     or every complete one in the folder ``path`` in the reverse order of writing; raises ``FileNotFoundError`` when
-    there is none."""
-    first = latest_checkpoint(path)
+    there is none. ``replay=False``: complete but for their replay chunks."""
+    first = latest_checkpoint(path, replay)
     folder = path.parent if CHECKPOINT_PATTERN.match(path.name) else path
-    written = find_checkpoints(folder, warn=False)
+    written = find_checkpoints(folder, warn=False, replay=replay)
     paths = [checkpoint.path for checkpoint in written]
     older = written[: paths.index(first.path)] if first.path in paths else []
     return [first, *reversed(older)]
@@ -142,6 +152,7 @@ def _load(
     device: th.device | str,
     algorithm: type[BaseAlgorithm] | None,
     custom_objects: dict[str, Any] | None,
+    without_replay: bool = False,
 ) -> tuple[BaseAlgorithm, dict[str, Any]]:
     """:func:`load_checkpoint` of one checkpoint; raises :class:`CorruptCheckpointError` before it changes the
     callbacks or the RNGs if a file or chunk differs from its size or checksum."""
@@ -156,21 +167,23 @@ def _load(
             f"{checkpoint.path}: the model has {model.num_timesteps} steps, the state file {state['num_timesteps']}: "
             "the checkpoint is inconsistent"
         )
-    if "replay_buffer" in manifest:
+    if without_replay:
+        _refill_replay(model, checkpoint)
+    elif "replay_buffer" in manifest:
         buffer = read_replay_buffer(checkpoint.path, manifest)
         if not isinstance(buffer, ReplayBuffer):
             raise TypeError(f"{checkpoint.path}: the replay buffer is a {type(buffer).__name__}, not a ReplayBuffer")
         buffer.device = model.device  # as load_replay_buffer does
         model.replay_buffer = buffer  # type: ignore[attr-defined]
         register_origin(buffer, checkpoint.path.parent, manifest)
-    elif (checkpoint.path / REPLAY_BUFFER_FILE).exists():
+    elif (checkpoint.path / REPLAY_BUFFER_FILE).exists():  # the full pickle
         expected = manifest.get("sha256", {}).get(REPLAY_BUFFER_FILE)
         if expected is not None and sha256_file(checkpoint.path / REPLAY_BUFFER_FILE) != expected:
             raise CorruptCheckpointError(
                 checkpoint.path, REPLAY_BUFFER_FILE, "does not match its SHA-256 checksum in the manifest"
             )
         model.load_replay_buffer(checkpoint.path / REPLAY_BUFFER_FILE)  # type: ignore[attr-defined]
-    if "replay_buffer" in manifest or (checkpoint.path / REPLAY_BUFFER_FILE).exists():
+    if not without_replay and ("replay_buffer" in manifest or (checkpoint.path / REPLAY_BUFFER_FILE).exists()):
         n_envs = model.replay_buffer.n_envs  # type: ignore[attr-defined]
         if n_envs != model.n_envs:
             raise ValueError(
@@ -186,6 +199,27 @@ def _load(
     return model, state
 
 
+def _refill_replay(model: BaseAlgorithm, checkpoint: Checkpoint) -> None:
+    """Leave the model's new, empty replay buffer, and have it refilled with ``learning_starts`` random steps from
+    now on; warn how many transitions the checkpoint's buffer held."""
+    held = "all its stored transitions are"
+    try:
+        _, state = pickle.loads(read_verified(checkpoint.path, checkpoint.manifest, REPLAY_STATE_FILE))
+        rows = state["buffer_size"] if state["full"] else state["pos"]
+        held = f"the {rows * state['n_envs']} transitions it held are"
+    except Exception:  # a full pickle (not read), or a small state that is damaged too: the count is not known
+        pass
+    starts = int(getattr(model, "learning_starts", 0))
+    if hasattr(model, "learning_starts"):
+        model.learning_starts = model.num_timesteps + starts
+    warnings.warn(
+        f"Resuming {checkpoint.path} without its replay buffer: {held} lost. The networks, optimisers, reward "
+        f"scaler, counters and evaluations are restored; the empty buffer is refilled with {starts} uniformly "
+        f"random steps (learning_starts, now {model.num_timesteps + starts}) before the updates go on.",
+        stacklevel=4,
+    )
+
+
 def resume(
     path: str | os.PathLike,
     env: GymEnv,
@@ -197,6 +231,7 @@ def resume(
     device: th.device | str = "auto",
     algorithm: type[BaseAlgorithm] | None = None,
     custom_objects: dict[str, Any] | None = None,
+    without_replay: bool = False,
 ) -> BaseAlgorithm:
     """Continue a run from its newest complete checkpoint until ``total_timesteps`` (the run's x-axis).
 
@@ -213,9 +248,11 @@ def resume(
     :param device: torch device of the model
     :param algorithm: the model class; ``None``: the one recorded in the checkpoint
     :param custom_objects: passed to ``load``
+    :param without_replay: start from an empty replay buffer, refilled with random steps: the way on when every
+        checkpoint's replay is damaged beyond repair (:func:`load_checkpoint`)
     :return: the trained model
     """
-    model, state = load_checkpoint(path, env, callback, device, algorithm, custom_objects)
+    model, state = load_checkpoint(path, env, callback, device, algorithm, custom_objects, without_replay)
     total = state["total_timesteps"] if total_timesteps is None else total_timesteps
     remaining = total - model.num_timesteps
     if remaining <= 0:

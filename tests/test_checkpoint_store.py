@@ -437,3 +437,27 @@ def test_a_replay_damaged_beyond_repair_in_every_checkpoint_resumes_without_it(t
     )
     assert model.num_timesteps == total and model._n_updates == updates + total - (newest.num_timesteps + 30)
     assert list(evaluations(tmp_path / "run")["timesteps"]) == list(range(EVAL_FREQ, total + 1, EVAL_FREQ))
+
+
+def test_rotation_makes_its_renames_durable_before_it_deletes_anything(tmp_path, monkeypatch):
+    """A power cut must never bring back an old checkpoint's name without its files or chunks: the old folders are
+    renamed out, the folder fsync'ed, and only then their files and unused chunks deleted."""
+    folder = tmp_path / "checkpoints"
+    model = make_model(make_env(), buffer_size=30)  # wraps: the rows of the first checkpoint get overwritten
+    callback = ResumableCheckpointCallback(20, folder, keep_last=1, episode_end_wait=0)
+    model.learn(41, callback=callback)  # checkpoints at 20 and 40: the one at 20 is rotated away
+    events: list[str] = []
+    from sb3_vsimba.checkpoints import layout
+
+    rename, rmtree, fsync, unlink = layout.os.rename, layout.shutil.rmtree, layout._fsync, Path.unlink
+    monkeypatch.setattr(layout.os, "rename", lambda a, b: (events.append(f"rename {Path(a).name}"), rename(a, b))[1])
+    monkeypatch.setattr(layout.shutil, "rmtree", lambda p, **k: (events.append("rmtree"), rmtree(p, **k))[1])
+    monkeypatch.setattr(layout, "_fsync", lambda p: (events.append(f"fsync {Path(p).name}"), fsync(p))[1])
+    monkeypatch.setattr(store, "_fsync", lambda p: (events.append(f"fsync {Path(p).name}"), fsync(p))[1])
+    monkeypatch.setattr(Path, "unlink", lambda p, **k: (events.append("unlink chunk"), unlink(p, **k))[1])
+    model.learn(20, callback=callback, reset_num_timesteps=False)  # writes the one at 60, rotates 40 away
+    rotation = events[events.index("rename checkpoint_40_steps") :]
+    assert rotation[1] == "fsync checkpoints", rotation
+    assert rotation.index("rmtree") > 1 and rotation.index("unlink chunk") > rotation.index("rmtree")
+    assert rotation[-1] == f"fsync {store.CHUNK_DIR}"
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [60]

@@ -144,11 +144,13 @@ def train_task(run: dict[str, Any], threads: int, gpus: float) -> dict[str, Any]
     }
     ours, theirs = socket.socketpair()
     with ours:
-        with theirs:
+        with theirs, (folder / LOG_FILE).open("ab") as log:
             keeper = subprocess.Popen(
                 [sys.executable, KEEPER, json.dumps(spec), str(theirs.fileno())],
                 pass_fds=(theirs.fileno(),),
                 stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=log,
                 env=train_environment(threads, gpus),
                 start_new_session=True,
             )

@@ -168,6 +168,17 @@ def _lock(path: Path, log: Any, timeout: float) -> int:
         time.sleep(0.2)
 
 
+def _gone(task: socket.socket) -> bool:
+    """Whether the task closed its end of the socket (without waiting)."""
+    readable, _, _ = select.select([task], [], [], 0)
+    if not readable:
+        return False
+    try:
+        return task.recv(4096, socket.MSG_PEEK) == b""
+    except OSError:
+        return True
+
+
 def _child_setup(keeper: int) -> None:
     """In the ``train`` child before ``exec``: ``SIGTERM`` when the keeper dies (Linux), the signals' default
     actions (the keeper ignores some), and an exit if the keeper died already."""
@@ -223,6 +234,9 @@ def keep(spec: dict[str, Any], task: socket.socket) -> dict[str, Any]:
         folder.mkdir(parents=True, exist_ok=True)
         lock = _lock(folder / LOCK_FILE, log, spec.get("lock_timeout", LOCK_TIMEOUT))
         try:
+            if _gone(task):  # cancelled while this keeper waited for the lock: nothing to start
+                _say(log, "its Ray task is gone before the train started: nothing to do")
+                return {"state": "queued", "error": "the task was cancelled before its train started"}
             command, attempt, resumed_from = _command(spec, log)
             keeper = os.getpid()
             train = subprocess.Popen(

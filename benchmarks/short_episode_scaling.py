@@ -48,8 +48,8 @@ def run(env_name: str, restart: bool, steps: int) -> tuple[list[float], float]:
         venv = VecReturnScaling(venv, gamma=0.99)
     model = VSimbaSAC("MlpPolicy", venv, gamma=0.99, buffer_size=10_000, seed=0, **kwargs)
     fractions: list[float] = []
-    watch = model._watch_target_clipping
-    model._watch_target_clipping = lambda fraction, n: (fractions.append(fraction), watch(fraction, n))
+    watch = model.guards.clipping.observe
+    model.guards.clipping.observe = lambda fraction, n: (fractions.append(fraction), watch(fraction, n))
     model.learn(steps)
     scaler = model.reward_scaler if model.reward_scaler is not None else model.get_vec_normalize_env()
     return fractions, scaler.reward_scale

@@ -9,16 +9,19 @@ glue eager. Here the step is one function of tensors that ``torch.compile`` trac
 - the gradients come from ``torch.func`` (``vjp`` of the encoder, ``grad`` of the actor and critic losses, over
   ``functional_call`` of the policy's own modules), so forward and backward of all three losses land in one
   inference graph: one compiled-region call per gradient step, no autograd graph at run time;
-- the optimisers are stepped inside it by ``torch.optim``'s functional Adam(W) on the optimisers' own state tensors
-  (``exp_avg``, ``exp_avg_sq``, ``step``), so ``optimizer.state_dict()``, ``save``/``load`` and checkpoints stay those
-  of eager mode and interchangeable with it; the learning rate is a tensor filled from the param group at every
-  ``train()`` call, so schedules change it without a recompilation;
+- the optimisers are stepped inside it on their own state tensors (``exp_avg``, ``exp_avg_sq``, ``step``), so
+  ``optimizer.state_dict()``, ``save``/``load`` and checkpoints stay those of eager mode and interchangeable with it:
+  a fused group (the paper's AdamW) by the fused kernel itself (:func:`fused_adam`, an operator the compiler calls in
+  place), any other by ``torch.optim``'s functional Adam in its capturable form. The learning rate is a tensor filled
+  from the param group at every ``train()`` call, so schedules change it without a recompilation;
 - the random numbers (the shifts of the augmentation, the actor's and the target's Gaussian noise) are drawn before
   the call, by the same calls in the same order as the eager step draws them, into static input buffers. The captured
   step so sees the eager step's numbers: after a seeded run the two modes differ by float reassociation only;
 - the batch is copied into the same static buffers (with frames stored on the batches' device and no prefetching,
   the buffer gathers the frames into them directly), and the logged scalars come back as one tensor, read with the
-  other ``train()`` values at its single host synchronisation.
+  other ``train()`` values at its single host synchronisation;
+- on a CPU the encoder runs in equal batch chunks, half the eager encoder's (``VSimbaEncoder.cpu_chunk_bytes``):
+  whole-batch maps are too large for the allocator to recycle, and their fresh pages cost a fifth of a step.
 
 On CUDA the same compiled step is then recorded once as a CUDA graph (``torch.cuda.CUDAGraph``, after two warm-up
 steps) and replayed: one graph launch per gradient step. Its inputs are the static buffers, the parameters and the
@@ -27,9 +30,9 @@ replaced (``optimizer.load_state_dict``). Where recording fails, a warning says 
 without the graph.
 
 Why ``torch.func`` and not compiled autograd (``torch._dynamo.config.compiled_autograd``): compiled autograd compiles
-each ``backward()`` into its own graph beside the forward graphs, so a step of three losses is at least six region
-calls with eager optimiser steps between them, and it traces the autograd graph anew at every call; the functional
-step is one region, its backward fused with its forward (measured: benchmarks/README.md, "Compiled updates").
+each ``backward()`` into its own graph beside the forward graphs and cannot trace the fused optimiser steps, which
+break the graph: 18 region calls and 15 graph breaks per step, measured on the eager step compiled whole; the
+functional step is one region, its backward fused with its forward (benchmarks/README.md, "Compiled updates").
 
 What it does not capture is refused before training (:func:`check_supported`): gSDE (its exploration matrix is
 resampled through ``torch.distributions`` at every step) and optimisers other than Adam and AdamW.
@@ -54,6 +57,7 @@ from torch.optim.adam import adam
 from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.distributional import categorical_td_target, edge_mass
 from sb3_vsimba.errors import InvalidValueError
+from sb3_vsimba.torch_layers import VSimbaEncoder
 
 if TYPE_CHECKING:
     from sb3_vsimba.vsimba_sac import VSimbaSAC
@@ -193,6 +197,7 @@ class CapturedUpdate:
         self.use_graph = self._device.type == "cuda"
         self._step = th.compile(self._gradient_step, **COMPILE_KWARGS)
         self._static: tuple[ReplayBufferSamples, _Draws] | None = None
+        self._encoder_chunks = 1
         self._lrs: list[list[th.Tensor]] = []
         self._graphs: dict[tuple[Any, ...], tuple[th.cuda.CUDAGraph, th.Tensor]] = {}
         self._graph_addresses: list[int] = []
@@ -247,6 +252,7 @@ class CapturedUpdate:
                     bool(group["amsgrad"]),
                     bool(group["maximize"]),
                     isinstance(optimizer, th.optim.AdamW) or bool(group.get("decoupled_weight_decay", False)),
+                    bool(group.get("fused")),
                 )
                 for group in optimizer.param_groups
             )
@@ -271,6 +277,7 @@ class CapturedUpdate:
         the next observations, per image key; the actor's noise; the target's)."""
         if self._static is None or [t.shape for t in _flatten(self._static[0])] != [t.shape for t in _flatten(data)]:
             self._static = self._allocate(data)  # another batch size compiles (and records) its own step, once
+            self._encoder_chunks = self._chunks(data.observations)
         batch, draws = self._static
         for static, value in zip(_flatten(batch), _flatten(data), strict=True):
             if value.data_ptr() != static.data_ptr():  # the buffer may have gathered the frames into it already
@@ -302,6 +309,21 @@ class CapturedUpdate:
         noise = th.empty_like(data.actions, dtype=next(self.model.actor.parameters()).dtype)
         draws = _Draws(shifts(data.observations), shifts(data.next_observations), noise, th.empty_like(noise))
         return batch, draws
+
+    def _chunks(self, observations: Any) -> int:
+        """Equal batch chunks for the critic's encoder: on the CPU of at most half the samples of the eager encoder's
+        chunks (``VSimbaEncoder.cpu_chunk_bytes``: maps small enough for the allocator to recycle instead of mapping
+        fresh pages at every call; the compiled step was fastest with half of them: benchmarks/README.md), else 1."""
+        extractor = self.model.critic.features_extractor
+        encoders = getattr(extractor, "encoders", {"": extractor})
+        images = observations if isinstance(observations, dict) else {"": observations}
+        sizes = [
+            max(1, encoder._chunk_size(images[key]) // 2)
+            for key, encoder in encoders.items()
+            if isinstance(encoder, VSimbaEncoder) and key in images
+        ]
+        batch = next(_flatten(observations)).shape[0]
+        return max([1] + [-(-batch // size) for size in sizes])
 
     def static_observations(self) -> tuple[Any, Any] | None:
         """The static buffers of the observations and next observations (for a replay buffer that gathers into
@@ -416,10 +438,16 @@ class CapturedUpdate:
         discounts = batch.discounts if batch.discounts is not None else th.full_like(batch.rewards, model.gamma)
 
         encoder_params = {name: params[name] for name in self._encoder_names}
-        features, encoder_vjp = vjp(
-            lambda p: self._call({**params, **p}, critic.extract_features, observations, encoder), encoder_params
-        )
-        next_features = self._call(params, critic.extract_features, next_observations, encoder)
+
+        def encode(p: dict[str, th.Tensor], obs: Any) -> th.Tensor:
+            parts = [
+                self._call({**params, **p}, critic.extract_features, part, encoder) for part in _split(obs, chunks)
+            ]
+            return th.cat(parts) if len(parts) > 1 else parts[0]
+
+        chunks = self._encoder_chunks
+        features, encoder_vjp = vjp(lambda p: encode(p, observations), encoder_params)
+        next_features = encode({}, next_observations)
 
         # 1. Actor, on detached features (or its own encoder's).
         actor_alpha = alpha = th.exp(log_ent_coef) if log_ent_coef is not None else model.ent_coef_tensor
@@ -515,9 +543,23 @@ class CapturedUpdate:
         configs: tuple[tuple[tuple[Any, ...], ...], ...],
         lrs: list[list[th.Tensor]],
     ) -> None:
-        """Optimiser ``index``'s step with torch.optim's functional Adam (capturable: no host reads) on its state."""
+        """Optimiser ``index``'s step on its own state: the fused kernel of a fused group (:func:`fused_adam`), else
+        torch.optim's functional Adam in its capturable form (no host reads), which the compiler fuses."""
         for state, config, lr in zip(states[index], configs[index], lrs[index], strict=True):
-            beta1, beta2, weight_decay, eps, amsgrad, maximize, decoupled = config
+            beta1, beta2, weight_decay, eps, amsgrad, maximize, decoupled, fused = config
+            if fused:
+                fused_adam(
+                    [params[name] for name in state.params],
+                    [grads[name] for name in state.params],
+                    state.exp_avgs,
+                    state.exp_avg_sqs,
+                    state.max_exp_avg_sqs,
+                    state.steps,
+                    lr,
+                    [beta1, beta2, weight_decay, eps],
+                    [amsgrad, maximize, decoupled],
+                )
+                continue
             adam(
                 [params[name] for name in state.params],
                 [grads[name] for name in state.params],
@@ -538,6 +580,60 @@ class CapturedUpdate:
             )
 
 
+@th.library.custom_op(
+    "sb3_vsimba::fused_adam", mutates_args=("params", "exp_avgs", "exp_avg_sqs", "max_exp_avg_sqs", "steps")
+)
+def fused_adam(
+    params: list[th.Tensor],
+    grads: list[th.Tensor],
+    exp_avgs: list[th.Tensor],
+    exp_avg_sqs: list[th.Tensor],
+    max_exp_avg_sqs: list[th.Tensor],
+    steps: list[th.Tensor],
+    lr: th.Tensor,
+    hyperparameters: list[float],
+    flags: list[bool],
+) -> None:
+    """The step of a fused Adam(W) (``torch.optim``'s ``_fused_adam``: the step counts, then one fused kernel), as an
+    operator the compiler calls in place. Written as a custom operator because the compiler traces neither
+    ``torch.optim``'s fused path (disabled for it) nor the fused kernel with a tensor learning rate (no meta
+    kernel); in the graph it is the eager kernel, so the update is the eager optimiser's, at its speed (on a CPU
+    the compiler's own code for the functional Adam took 20 times as long).
+
+    :param hyperparameters: ``[beta1, beta2, weight_decay, eps]``
+    :param flags: ``[amsgrad, maximize, decoupled_weight_decay]``
+    """
+    beta1, beta2, weight_decay, eps = hyperparameters
+    amsgrad, maximize, decoupled = flags
+    # The fused kernel reads a parameter, its gradient and its moments element by element in memory order: a gradient
+    # laid out otherwise (a channels-last convolution weight's, from torch.func) is copied into the parameter's layout.
+    grads = [g if g.stride() == p.stride() else th.empty_like(p).copy_(g) for p, g in zip(params, grads, strict=True)]
+    th._foreach_add_(steps, 1)
+    kernel = th._fused_adamw_ if decoupled else th._fused_adam_
+    kernel(
+        params,
+        grads,
+        exp_avgs,
+        exp_avg_sqs,
+        max_exp_avg_sqs,
+        steps,
+        amsgrad=amsgrad,
+        lr=lr,
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=weight_decay,
+        eps=eps,
+        maximize=maximize,
+        grad_scale=None,
+        found_inf=None,
+    )
+
+
+@fused_adam.register_fake
+def _fused_adam_fake(*args: Any) -> None:
+    """Nothing to infer: the operator only updates its arguments in place."""
+
+
 def _initial_state(param: th.Tensor, group: dict[str, Any]) -> dict[str, th.Tensor]:
     """The state ``torch.optim.Adam._init_group`` gives a parameter at its first step."""
     state = {
@@ -550,6 +646,16 @@ def _initial_state(param: th.Tensor, group: dict[str, Any]) -> dict[str, th.Tens
     if group["amsgrad"]:
         state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
     return state
+
+
+def _split(observations: Any, chunks: int) -> list[Any]:
+    """``chunks`` nearly equal parts of an observation batch (a tensor, or a dict of tensors split alike)."""
+    if chunks == 1:
+        return [observations]
+    if isinstance(observations, dict):
+        parts = {key: th.tensor_split(value, chunks) for key, value in observations.items()}
+        return [{key: part[i] for key, part in parts.items()} for i in range(chunks)]
+    return list(th.tensor_split(observations, chunks))
 
 
 def _flatten(value: Any) -> Iterator[th.Tensor]:

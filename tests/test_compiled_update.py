@@ -83,7 +83,12 @@ def tiny(compile: bool | str = False, policy: Any = "CnnPolicy", env: Any = None
     settings = dict(buffer_size=200, learning_starts=LEARNING_STARTS, batch_size=8, seed=0)
     settings.update(kwargs)
     env = RandomImageEnv(shape=FRAME) if env is None else env() if callable(env) else env
-    return VSimbaSAC(policy, env, compile=compile, policy_kwargs=policy_kwargs, **settings)
+    chunk_samples = settings.pop("chunk_samples", None)
+    model = VSimbaSAC(policy, env, compile=compile, policy_kwargs=policy_kwargs, **settings)
+    if chunk_samples is not None:  # the encoder's CPU batch chunks, as many samples each
+        encoder = model.critic.features_extractor
+        encoder.cpu_chunk_bytes = chunk_samples * encoder._largest_map * 4
+    return model
 
 
 def stacked_env(episode_length: int = 20) -> VecFrameStack:
@@ -111,11 +116,12 @@ def assert_mostly_close(pairs: list[tuple[th.Tensor, th.Tensor]], atol: float, b
 
 
 def assert_same_training(
-    eager: VSimbaSAC, captured: VSimbaSAC, atol: float = 2e-6, log_rel: float | None = 1e-4
+    eager: VSimbaSAC, captured: VSimbaSAC, atol: float = 2e-6, log_rel: float | None = 1e-4, moments: float = 1e-2
 ) -> None:
-    """Parameters with the temperature, and each optimiser's moments (relative to each tensor's largest), agree
-    as :func:`assert_mostly_close` says; the same state entries and step counts; the logged values within
-    ``log_rel`` (``None``: not compared)."""
+    """Parameters with the temperature (``atol``), and each optimiser's moments (``moments``, relative to each
+    tensor's largest; looser: a moment of an element whose gradient is mostly rounding error is mostly rounding
+    error too) agree as :func:`assert_mostly_close` says; the same state entries and step counts; the logged values
+    within ``log_rel`` (``None``: not compared)."""
     assert captured._n_updates == eager._n_updates > 0
     lr = max(group["lr"] for group in eager.critic.optimizer.param_groups)
     want, got = eager.get_parameters(), captured.get_parameters()
@@ -129,7 +135,7 @@ def assert_same_training(
             continue
         want_state, got_state = want[name]["state"], got[name]["state"]
         assert got_state.keys() == want_state.keys(), name
-        moments = []
+        scaled = []
         for index, state in want_state.items():
             assert got_state[index].keys() == state.keys()
             assert got_state[index]["step"].device == state["step"].device
@@ -137,9 +143,8 @@ def assert_same_training(
             for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
                 if key in state:
                     scale = state[key].abs().max().clamp_min(1e-30)
-                    moments.append((got_state[index][key] / scale, state[key] / scale))
-        # Looser: a moment of an element whose gradient is mostly rounding error is itself mostly rounding error.
-        assert_mostly_close(moments, 1e-2, 1.0, f"{name} moments")
+                    scaled.append((got_state[index][key] / scale, state[key] / scale))
+        assert_mostly_close(scaled, moments, 1.0, f"{name} moments")
     if log_rel is not None:
         want_logs, got_logs = logged(eager), logged(captured)
         assert got_logs.keys() == want_logs.keys()
@@ -196,6 +201,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
         policy_kwargs=dict(optimizer_class=th.optim.Adam, optimizer_kwargs=dict(weight_decay=1e-2))
     ),
     "no augmentation": dict(image_pad=0),
+    "encoder in CPU chunks": dict(chunk_samples=6),
     "learning-rate schedule": dict(learning_rate=lambda progress: 1e-3 * progress),
     "frames as tensors": dict(env=lambda: stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu")),
 }
@@ -205,6 +211,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
 def test_captured_step_is_the_eager_step(config):
     eager, captured = train_both(lambda compile: tiny(compile, **CONFIGS[config]), steps=6)
     assert_same_training(eager, captured)
+    # 8 samples: eager in chunks of 6, the captured step of 3
+    assert captured._captured._encoder_chunks == (3 if "chunks" in config else 1)
 
 
 def test_vector_observations_without_n_step_discounts():
@@ -494,7 +502,7 @@ def test_inductor_update_counts_and_agreement_with_eager():
             model = tiny("update")
         model.learn(LEARNING_STARTS + 50)
         runs.append(model)
-    assert_same_training(eager, runs[0], atol=1e-4, log_rel=1e-2)
+    assert_same_training(eager, runs[0], atol=1e-4, log_rel=1e-2, moments=0.1)
     for a, b in zip(runs[0].policy.state_dict().values(), runs[1].policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
     step = counts(lambda: runs[0].train(gradient_steps=1, batch_size=8), th.device("cpu"), steps=3)

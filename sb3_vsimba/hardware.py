@@ -213,7 +213,7 @@ def describe_hardware(segment: dict[str, Any]) -> list[str]:
     if segment.get("memory_bytes"):
         lines.append(f"RAM {segment['memory_bytes'] / _GIB:.1f} GiB")
     versions = segment.get("versions") or {}
-    software = [f"torch {versions.get('torch') or 'unknown'}"]
+    software = [f"sb3-vsimba {versions.get('sb3-vsimba') or 'unknown'}", f"torch {versions.get('torch') or 'unknown'}"]
     if segment.get("cuda"):
         software.append(f"CUDA {segment['cuda']}")
     if segment.get("hip"):

@@ -77,7 +77,7 @@ def test_collect_hardware_on_this_cpu(one_torch_thread):
     assert versions["numpy"] == np.__version__ and versions["sb3-vsimba"] == sb3_vsimba.__version__
     assert segment["os"] == platform.platform() and segment["host"] == socket.gethostname()
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", segment["recorded_at"])
-    software = f"torch {th.__version__}" + (f", CUDA {th.version.cuda}" if th.version.cuda else "")
+    software = f"sb3-vsimba {sb3_vsimba.__version__}, torch {th.__version__}" + (f", CUDA {th.version.cuda}" if th.version.cuda else "")
     cpus = f"{os.cpu_count()} CPUs" if usable in (None, os.cpu_count()) else f"{usable} of {os.cpu_count()} CPUs"
     assert describe_hardware(segment)[:2] == [f"cpu {segment['device_name']}", f"{cpus}, 1 torch thread"]
     assert describe_hardware(segment)[-1].startswith(software)
@@ -108,7 +108,7 @@ def test_a_cuda_device_is_named_by_its_index(monkeypatch):
     lines = describe_hardware(current)
     assert lines[0] == f"cuda:1 {names[1]} (79.1 GiB)"
     assert lines[1].startswith(f"{current['cpu']['model']}: ")  # the GPU's line names the device, this the CPU
-    assert lines[-1] == f"torch {th.__version__}, CUDA 12.4, cuDNN 9.1.0"
+    assert lines[-1] == f"sb3-vsimba {sb3_vsimba.__version__}, torch {th.__version__}, CUDA 12.4, cuDNN 9.1.0"
 
 
 @pytest.mark.skipif(not th.cuda.is_available() or shutil.which("nvidia-smi") is None, reason="needs a CUDA GPU")

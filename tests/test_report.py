@@ -112,7 +112,7 @@ MOVED = ("no-ln", CHEETAH, 0)
 #: The compute table's cells of those machines, written out.
 A100_DEVICE, H100_DEVICE = f"cuda:0 {A100} (80.0 GiB)", f"cuda:0 {H100} (80.0 GiB)"
 MACHINE_LINES = ["AMD EPYC 7763 64-Core Processor: 16 of 256 CPUs, 16 torch threads", "RAM 1024.0 GiB",
-                 "torch 2.5.1, CUDA 12.4, cuDNN 9.1.0"]  # fmt: skip
+                 "sb3-vsimba 0.1.0, torch 2.5.1, CUDA 12.4, cuDNN 9.1.0"]  # fmt: skip
 
 
 def score_curve(final: float, steps: np.ndarray) -> np.ndarray:

@@ -34,8 +34,19 @@ from sb3_vsimba.report.paper import (
     effect_class,
     load_paper_results,
 )
-from sb3_vsimba.report.render import CURVES_FIGURE, NOT_RUN, TABLE1_FIGURE, Report, partial_label
+from sb3_vsimba.report.render import (
+    CLASS_COLOURS,
+    CURVES_FIGURE,
+    NOT_RUN,
+    TABLE1_FIGURE,
+    Cell,
+    Report,
+    Section,
+    Table,
+    partial_label,
+)
 from sb3_vsimba.report.scores import (
+    DMC_MAX_RETURN,
     Aggregate,
     TaskScore,
     aggregate,
@@ -48,7 +59,9 @@ from sb3_vsimba.report.scores import (
 
 __all__ = [
     "BASELINE",
+    "CLASS_COLOURS",
     "CURVES_FIGURE",
+    "DMC_MAX_RETURN",
     "HARDWARE_NOT_RECORDED",
     "NEUTRAL",
     "NOT_RUN",
@@ -56,6 +69,7 @@ __all__ = [
     "REFERENCE",
     "TABLE1_FIGURE",
     "Aggregate",
+    "Cell",
     "Column",
     "EffectClass",
     "PaperCell",
@@ -64,6 +78,8 @@ __all__ = [
     "PaperRow",
     "Report",
     "RunSpeed",
+    "Section",
+    "Table",
     "TaskScore",
     "aggregate",
     "effect_class",

@@ -69,21 +69,6 @@ class RunSpeed:
         """The distinct machines the run trained on, in order (:func:`sb3_vsimba.hardware.describe_hardware`)."""
         return tuple(dict.fromkeys(tuple(describe_hardware(segment)) for segment in self.hardware))
 
-    @property
-    def env_steps_per_second(self) -> float:
-        """Env steps per wall-clock second."""
-        return self.env_steps / self.seconds
-
-    @property
-    def updates_per_second(self) -> float | None:
-        """Gradient updates per wall-clock second."""
-        return None if self.updates is None else self.updates / self.seconds
-
-    @property
-    def hours_per_million(self) -> float:
-        """Wall-clock hours per 1M env steps at this speed."""
-        return 1e6 / self.env_steps_per_second / 3600.0
-
 
 def _monitor_episodes(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative agent steps and wall time (seconds since the env was made) at each episode end in ``folder``.

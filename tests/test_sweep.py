@@ -356,9 +356,10 @@ def test_a_sigkilled_worker_stops_its_run_with_a_checkpoint_and_a_sigkilled_trai
     state = read_json(run.folder / RUN_FILE)
     assert state["attempts"] == 3 and state["start_steps"] > preempted_at and state["state"] == "done"
     attempts = (run.folder / LOG_FILE).read_text().split("=== attempt")[1:]
-    assert len(attempts) == 3 and "--resume" not in attempts[0]
-    assert all(f"--resume {run.run_dir}" in attempt for attempt in attempts[1:])
-    assert "train was killed by SIGKILL" in attempts[1]
+    commands = [attempt.splitlines()[0] for attempt in attempts]
+    assert len(attempts) == 3 and "--resume" not in commands[0]
+    assert all(f"--resume {run.run_dir}" in command for command in commands[1:])
+    assert "train exited with status -9" in attempts[1]
     assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps == 300
     with np.load(run.run_dir / "evaluations.npz") as data:
         np.testing.assert_array_equal(data["timesteps"], [80, 160, 240])

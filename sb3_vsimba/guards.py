@@ -112,12 +112,14 @@ def channels_per_frame(space: spaces.Box, n_stack: int | None) -> int:
 
 def near_gray_share(frames: th.Tensor, per_frame: int) -> float | None:
     """Share of the pixels of the newest frame of each observation whose three colour channels lie within
-    :data:`NEAR_GRAY_LEVELS` of each other (``None`` unless frames have three channels).
+    :data:`NEAR_GRAY_LEVELS` of each other (``None`` unless a frame has a multiple of three channels). ``3 k``
+    channels per frame (a stack that ``VecFrameStack`` did not make, e.g. a gym wrapper's) are judged on their last
+    three, the newest colour frame where ``VecFrameStack`` also keeps it.
 
     :param frames: ``(B, C, H, W)`` observations, uint8 or scaled to [0, 1]
     :param per_frame: channels per frame
     """
-    if per_frame != 3:
+    if per_frame % 3:
         return None
     newest = frames[:, -3:].float() * (255.0 if frames.dtype != th.uint8 else 1.0)
     spread = newest.amax(dim=1) - newest.amin(dim=1)

@@ -318,6 +318,54 @@ def test_near_gray_colour_frames_of_a_paper_env_are_decided_again_before_the_fir
     assert any(p is weight for group in model.critic.optimizer.param_groups for p in group["params"])
 
 
+class ChannelStack(gym.Wrapper):
+    """The last ``n`` frames concatenated along the channels, newest last, as a gym wrapper (not ``VecFrameStack``)
+    stacks them: ``(n C, H, W)`` frames that no VecEnv wrapper describes."""
+
+    def __init__(self, env: gym.Env, n: int = 3):
+        super().__init__(env)
+        channels, height, width = env.observation_space.shape
+        self.n, self.frames = n, []
+        self.observation_space = spaces.Box(0, 255, (n * channels, height, width), np.uint8)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.frames = [obs] * self.n
+        return np.concatenate(self.frames), info
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        self.frames = [*self.frames[1:], obs]
+        return np.concatenate(self.frames), *rest
+
+
+def test_near_gray_share_judges_the_newest_three_channels_of_any_multiple_of_three():
+    from sb3_vsimba.guards import near_gray_share
+
+    colour = th.zeros(2, 3, 4, 4, dtype=th.uint8)
+    colour[:, 0] = 200  # red: channels 200 levels apart
+    gray = th.full((2, 3, 4, 4), 90, dtype=th.uint8)
+    assert near_gray_share(th.cat([colour, colour, gray], dim=1), 9) == 1.0
+    assert near_gray_share(th.cat([gray, gray, colour], dim=1), 9) == 0.0
+    assert near_gray_share(th.cat([gray, colour], dim=1), 6) == 0.0
+    assert near_gray_share(gray.float() / 255, 3) == 1.0
+    assert near_gray_share(gray[:, :2], 2) is None and near_gray_share(gray[:, :1], 1) is None
+
+
+def test_near_gray_frames_stacked_by_a_gym_wrapper_are_decided_again():
+    """Nine channels per observation and no VecFrameStack: "auto" reads them as colour (a multiple of three) and
+    takes the port's "channel" on a paper env; the first frames, near-gray in their newest three channels, decide
+    again before the first update."""
+    venv = paper_env(lambda env: ChannelStack(Grayscale(env, keep_channels=True)), frame_stack=1)
+    assert venv.observation_space.shape == (9, 32, 32)
+    model = vsimba(venv)
+    assert model.policy_kwargs["input_normalization"] == "channel"
+    with pytest.warns(UserWarning, match=r"'channel'.*maps the near-gray pixels of these frames \(100.0% .*'frame'"):
+        model.learn(21)
+    assert model.policy_kwargs["input_normalization"] == "frame" and model._n_updates == 1
+    assert isinstance(model.policy.encoder.input_norm, FrameLayerNorm)
+
+
 def test_auto_decides_per_image_key():
     """A colour key and a single-channel key of one paper env: the port's normalisation where the frames are colour,
     the brightness-keeping one where they are not; saved and loaded as a dict of one per key."""

@@ -374,6 +374,11 @@ class BlindnessCheck:
             encoders = {"": extractor}  # another policy's image encoder (DrQ-v2's, IMPALA's)
         return encoders
 
+    def _modes(self) -> dict[str, bool | str]:
+        """Each V-Simba image encoder's input normalisation by key, as ``input_normalization`` names it."""
+        encoders = image_encoders(self.model.critic.features_extractor)
+        return {key: False if e.input_normalization is None else e.input_normalization for key, e in encoders.items()}
+
     def run(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
         """Measure, log and warn.
 
@@ -435,7 +440,8 @@ class BlindnessCheck:
         encoder = self._encoders()[key]
         mode = getattr(encoder, "input_normalization", None)
         if worst.get("input", 0.0) >= BLIND_PAIRS_WARNING and mode in GRAY_BLIND_INPUT_NORMALIZATIONS:
-            value = {key: "frame"} if key else "frame"
+            # A dict must name every image key (per_key_input_normalization): the others keep their modes.
+            value = {**self._modes(), key: "frame"} if key else "frame"
             fix = (
                 f"The cause is its input normalisation {mode!r}, a per-pixel LayerNorm that maps every pixel whose "
                 "channels are equal (gray, white, black, single-channel frames) to one value: pass "

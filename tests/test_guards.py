@@ -142,6 +142,52 @@ def test_a_blind_choice_warns_through_augmentation_patches_dicts_and_stacks(case
     assert ("still frames" in message) == (case == "single-channel frame stack")
 
 
+class TwoCameras(GraySquare):
+    """The square seen by two cameras, as two image keys: ``"gray"`` (a light gray square on a darker gray floor) and
+    ``"colour"`` (the same square in red)."""
+
+    def __init__(self):
+        super().__init__(3)
+        self.observation_space = spaces.Dict({"colour": self.image_space, "gray": self.image_space})
+
+    def _obs(self):
+        gray = super()._obs()
+        colour = gray.copy()
+        colour[:, gray[0] == 200] = np.array([230, 20, 20], np.uint8)[:, None]
+        return {"colour": colour, "gray": gray}
+
+
+def test_the_fix_for_one_blind_key_of_several_is_a_dict_the_policy_accepts():
+    """Two image keys, one of them blind under the named "channel": the warning's fix names every image key (a dict
+    must, per_key_input_normalization), the blind one with "frame" and the other with its own mode. Passed as it
+    stands, it is accepted and the check stays silent."""
+    import ast
+    import re
+
+    def model(input_normalization):
+        return VSimbaSAC(
+            "MultiInputPolicy",
+            DummyVecEnv([TwoCameras]),
+            buffer_size=200,
+            batch_size=8,
+            learning_starts=20,
+            n_steps=1,
+            seed=0,
+            policy_kwargs=dict(SMALL, input_normalization=input_normalization),
+        )
+
+    blind = model("channel")
+    (message,) = learn_and_catch(blind, 22)
+    assert "image key 'gray''s encoder gives the same features to 100%" in message
+    assert blind.logger.name_to_value["train/blind_pairs/colour"] == 0.0
+    fix = ast.literal_eval(re.search(r"input_normalization=(\{[^}]*\})\)", message).group(1))
+    assert fix == {"colour": "channel", "gray": "frame"}
+    fixed = model(fix)
+    assert {key: e.input_normalization for key, e in fixed.policy.encoder.encoders.items()} == fix
+    assert not learn_and_catch(fixed, 22)
+    assert fixed.logger.name_to_value["train/blind_pairs/gray"] == 0.0
+
+
 def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_periodically(monkeypatch):
     """It runs at the start of a train() call, never inside the gradient steps (which make no host synchronisation
     of their own), before update 1 and then every BLINDNESS_CHECK_INTERVAL updates; set_env checks again."""

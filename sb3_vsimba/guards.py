@@ -21,6 +21,7 @@ from __future__ import annotations
 import warnings
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -185,8 +186,6 @@ class InputNormalizationChoice:
 
     def __init__(self, model: SAC, env: EnvFacts):
         self.model, self.env = model, env
-        #: Whether the first frames of the current env were looked at (they are, at the first ``train()``).
-        self.frames_checked = False
 
     def applies(self) -> bool:
         """Whether the policy has V-Simba image encoders, whose input normalisation ``"auto"`` leaves to the env (and
@@ -243,7 +242,6 @@ class InputNormalizationChoice:
         model = self.model
         if not self.applies():
             return
-        self.frames_checked = False
         kwargs = model.policy_kwargs
         said = model._input_normalization_reason
         if "input_normalization" not in kwargs:
@@ -310,43 +308,85 @@ class InputNormalizationChoice:
         return True
 
 
+def wrapper_chain(env: gym.Env) -> str:
+    """The classes of a gym env's wrappers, outermost first, and of the env they wrap: ``"A<B<Env"``."""
+    names = []
+    while isinstance(env, gym.Wrapper):
+        names.append(type(env).__qualname__)
+        env = env.env
+    return "<".join([*names, type(env).__qualname__])
+
+
 def env_signature(env: VecEnv | None) -> str | None:
-    """What the blindness check last ran on, saved with the model: the envs' registered ids (and, for envs in this
-    process, their classes) and the frame stack. A model loaded onto envs with another signature checks again before
-    its next update; one resumed on its own envs keeps its schedule, so its logs are those of the run it continues."""
+    """What the blindness check's schedule was made for, saved with the model: per env its registered id and gym
+    wrappers (for envs in this process the whole chain of wrapper classes and the env's class; for
+    ``SubprocVecEnv`` workers those their spec records, as read at set-up through ``get_attr``), and the frame stack.
+    A model loaded onto envs with another signature checks on a new schedule; one resumed on its own envs keeps its
+    schedule, so its logs are those of the run it continues. Either checks the frames before its first update after
+    the load (:class:`VSimbaGuards`), which no signature can replace: a wrapper of the VecEnv, or an env's own
+    options, may change the frames too."""
     if env is None:
         return None
-    ids = [str(getattr(spec, "id", None)) for spec in env.get_attr("spec")]
+    specs = env.get_attr("spec")
     base = env.unwrapped
-    if isinstance(base, DummyVecEnv):  # its envs live here: their classes cost nothing to read
-        ids = [f"{i}:{type(e.unwrapped).__qualname__}" for i, e in zip(ids, base.envs, strict=True)]
-    return f"{','.join(ids)};stack={frame_stack_size(env)}"
+    if isinstance(base, DummyVecEnv):  # its envs live here: reading them costs nothing and races with nothing
+        parts = [f"{getattr(spec, 'id', None)}:{wrapper_chain(e)}" for spec, e in zip(specs, base.envs, strict=True)]
+    else:
+        parts = [
+            f"{getattr(spec, 'id', None)}:"
+            + "<".join(w.entry_point for w in reversed(getattr(spec, "additional_wrappers", ())))
+            for spec in specs
+        ]
+    return f"{','.join(parts)};stack={frame_stack_size(env)}"
 
 
-def _probe_observations(model: SAC) -> th.Tensor | dict[str, th.Tensor] | None:
-    """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
-    or ``None`` while it holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS`. NumPy's global RNG, which the buffers
-    sample from, is left as it was, so training draws the same batches with and without the check."""
+def stored_transitions(model: SAC) -> int:
+    """Transitions the model's replay buffer holds."""
     buffer = model.replay_buffer
-    if buffer is None or buffer.size() * buffer.n_envs < BLINDNESS_MIN_TRANSITIONS:
+    return 0 if buffer is None else buffer.size() * buffer.n_envs
+
+
+def _probe_observations(model: SAC) -> tuple[th.Tensor | dict[str, th.Tensor], bool] | None:
+    """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
+    and whether that is the full probe. While the buffer holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS` (the first
+    updates of a model loaded onto a new env, or a small ``learning_starts``) half as many sampled transitions give
+    their observations and next observations: the frames there are (one stored transition has two). ``None`` for an
+    empty buffer. NumPy's global RNG, which the buffers sample from, is left as it was, so training draws the same
+    batches with and without the check."""
+    stored = stored_transitions(model)
+    if stored == 0:
         return None
+    full = stored >= BLINDNESS_MIN_TRANSITIONS
     state = np.random.get_state()
     try:
-        return buffer.sample(BLINDNESS_PROBES, env=model._sampling_env()).observations  # type: ignore[arg-type]
+        samples = model.replay_buffer.sample(  # type: ignore[union-attr]
+            BLINDNESS_PROBES if full else BLINDNESS_PROBES // 2, env=model._sampling_env()
+        )
     finally:
         np.random.set_state(state)
+    if full:
+        return samples.observations, True  # type: ignore[return-value]
+    obs, next_obs = samples.observations, samples.next_observations
+    if isinstance(obs, dict):
+        return {key: th.cat([obs[key], next_obs[key]]) for key in obs}, False  # type: ignore[index]
+    return th.cat([obs, next_obs]), False  # type: ignore[list-item]
 
 
 class BlindnessCheck:
     """Whether frames that differ give features that differ
     (:func:`~sb3_vsimba.diagnostics.blind_pair_fraction`), per image encoder, on un-augmented observations from the
     replay buffer: as they are, and, for frame stacks, as stills (each observation's newest frame repeated over its
-    stack, so that motion between the frames cannot stand in for their content). Run before the first update after
-    set-up or a new env and every :data:`BLINDNESS_CHECK_INTERVAL` updates, outside the gradient steps; its figures
-    are read with one host synchronisation per check. Logged as ``train/blind_pairs`` (``train/blind_pairs/<key>``
-    per image key of ``Dict`` observations); at :data:`BLIND_PAIRS_WARNING` or more a warning names the encoder, the
-    figure and the fix, once per encoder and env. The schedule (``model._blindness_next_update``, and
-    ``model._blindness_env``, the :func:`env_signature` it was made for) is saved with the model.
+    stack, so that motion between the frames cannot stand in for their content). Run outside the gradient steps; its
+    figures are read with one host synchronisation per check.
+
+    When it runs (:class:`VSimbaGuards`): before the first update after set-up, ``load`` or ``set_env``, on the
+    observations the buffer holds then, and on its schedule: on a new env (another :func:`env_signature`) once the
+    buffer holds :data:`BLINDNESS_MIN_TRANSITIONS`, then every :data:`BLINDNESS_CHECK_INTERVAL` updates. The schedule
+    (``model._blindness_next_update``, and ``model._blindness_env``, the signature it was made for) is saved with the
+    model, so a run resumed on its own envs continues it. Scheduled checks log ``train/blind_pairs``
+    (``train/blind_pairs/<key>`` per image key of ``Dict`` observations), so that a resumed run logs what the
+    uninterrupted one logs; every check warns at :data:`BLIND_PAIRS_WARNING` or more, naming the encoder, the figure
+    and the fix, once per encoder and env.
 
     :param model: the algorithm
     """
@@ -357,15 +397,14 @@ class BlindnessCheck:
         model._blindness_next_update, model._blindness_env = 0, None
 
     def reset(self) -> None:
-        """Check again before the next update (``set_env``)."""
+        """A new schedule, for a new env (``set_env``)."""
         self.model._blindness_env = None
+        self.warned.clear()
 
     def due(self) -> bool:
+        """Whether the schedule calls for a check: on a new env, or at the next check point."""
         model = self.model
-        if model._blindness_env != self.env.signature:
-            self.warned.clear()
-            return True
-        return model._n_updates >= model._blindness_next_update
+        return model._blindness_env != self.env.signature or model._n_updates >= model._blindness_next_update
 
     def _encoders(self) -> dict[str, Any]:
         extractor = self.model.critic.features_extractor
@@ -379,14 +418,19 @@ class BlindnessCheck:
         encoders = image_encoders(self.model.critic.features_extractor)
         return {key: False if e.input_normalization is None else e.input_normalization for key, e in encoders.items()}
 
-    def run(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
-        """Measure, log and warn.
+    def run(self, observations: th.Tensor | dict[str, th.Tensor], scheduled: bool, full: bool) -> bool:
+        """Measure, warn, and for a scheduled check log; a scheduled check on the full probe sets the next check
+        point.
 
         :param observations: the probe (:func:`_probe_observations`)
+        :param scheduled: the schedule called for it (:meth:`due`)
+        :param full: the probe has :data:`BLINDNESS_PROBES` sampled observations
+        :return: whether every encoder was judged (its probe had frames that differ)
         """
         model = self.model
-        model._blindness_next_update = model._n_updates + BLINDNESS_CHECK_INTERVAL
-        model._blindness_env = self.env.signature
+        if scheduled and full:
+            model._blindness_next_update = model._n_updates + BLINDNESS_CHECK_INTERVAL
+            model._blindness_env = self.env.signature
         n_stack = frame_stack_size(model.env)
         spaces_ = image_spaces(model.observation_space)
         rows: list[tuple[str, str, str]] = []
@@ -410,20 +454,21 @@ class BlindnessCheck:
                     figures.extend(blind_pair_fraction(probe, features))
                     rows.extend([(key, name, "features"), (key, name, "pairs")])
         if not figures:
-            return
+            return True
         values = th.stack(figures).cpu().tolist()  # the check's one host synchronisation
         results: dict[str, dict[str, dict[str, float]]] = {}
         for (key, name, what), value in zip(rows, values, strict=True):
             results.setdefault(key, {}).setdefault(name, {})[what] = value
-        for key, by_probe in results.items():
-            self._report(key, by_probe)
+        return all([self._report(key, by_probe, scheduled, full) for key, by_probe in results.items()])
 
-    def _report(self, key: str, by_probe: dict[str, dict[str, float]]) -> None:
+    def _report(self, key: str, by_probe: dict[str, dict[str, float]], log: bool, full: bool) -> bool:
+        """Log (``log``) and warn for one encoder; whether it was judged. Frames that never differ are named on the
+        full probe only: a few first transitions may well show one frame."""
         model = self.model
         judged = {name: r for name, r in by_probe.items() if r["pairs"] > 0}
         where = f"image key {key!r}'s encoder" if key else "the image encoder"
         if not judged:
-            if key + "/same" not in self.warned:
+            if full and key + "/same" not in self.warned:
                 self.warned.add(key + "/same")
                 warnings.warn(
                     f"VSimbaSAC: the {BLINDNESS_PROBES} observations sampled from the replay buffer for the blindness "
@@ -431,11 +476,12 @@ class BlindnessCheck:
                     "do not change with the state. Check the render (camera, size) or the observation keys.",
                     stacklevel=4,
                 )
-            return
+            return False
         name, worst = max(judged.items(), key=lambda item: item[1]["features"])
-        model.logger.record("train/blind_pairs" + (f"/{key}" if key else ""), worst["features"])
+        if log:
+            model.logger.record("train/blind_pairs" + (f"/{key}" if key else ""), worst["features"])
         if worst["features"] < BLIND_PAIRS_WARNING or key in self.warned:
-            return
+            return True
         self.warned.add(key)
         encoder = self._encoders()[key]
         mode = getattr(encoder, "input_normalization", None)
@@ -462,6 +508,7 @@ class BlindnessCheck:
             f"{model.num_timesteps}, before update {model._n_updates + 1}): the agent cannot tell them apart. {fix}",
             stacklevel=4,
         )
+        return True
 
 
 def support_bound(model: SAC) -> float:
@@ -779,6 +826,12 @@ class VSimbaGuards:
         self.input_normalization = InputNormalizationChoice(model, self.env)
         self.blindness = BlindnessCheck(model, self.env)
         self.clipping = TargetClipWatch(model)
+        #: The frames of the current env are still to be looked at: the input normalisation's near-gray check, and
+        #: a blindness check that judged its frames (set at set-up, ``load`` and ``set_env``).
+        self.choice_pending = self.check_pending = True
+
+    def _look_at_the_frames_again(self) -> None:
+        self.choice_pending = self.check_pending = True
 
     def before_build(self, n_stack: int | None) -> None:
         """At set-up, before the policy and the replay buffer are built.
@@ -786,6 +839,7 @@ class VSimbaGuards:
         :param n_stack: frames per observation of a ``VecFrameStack`` of images, else ``None``
         """
         self.env.refresh()
+        self._look_at_the_frames_again()
         fall_back_to_one_step_returns(self.model)
         self.input_normalization.decide()
         warn_on_discount_mismatch(self.model)
@@ -798,25 +852,30 @@ class VSimbaGuards:
     def env_changed(self) -> None:
         """After ``set_env``: decide the input normalisation and the reward scaling again, check again."""
         self.env.refresh()
-        self.input_normalization.frames_checked = False
+        self._look_at_the_frames_again()
         self.input_normalization.revisit()
         configure_reward_scaling(self.model)
         self.blindness.reset()
 
     def before_train(self) -> None:
-        """At the start of each ``train()`` call: when a blindness check is due, the first frames decide the input
-        normalisation (once per env) and the check runs."""
-        if not self.blindness.due():
+        """At the start of each ``train()`` call, before its first update. At the first call after set-up, ``load``
+        or ``set_env`` the frames there are decide the input normalisation again where ``"auto"``'s choice would be
+        blind on them, and the blindness check runs on them, whatever its schedule (a model resumed on envs of the
+        same :func:`env_signature` may still see other frames); until a check judged frames that differ it runs at
+        each call. The scheduled checks run on the full probe (:func:`_probe_observations`)."""
+        scheduled = self.blindness.due()
+        if not self.check_pending and not (scheduled and stored_transitions(self.model) >= BLINDNESS_MIN_TRANSITIONS):
             return
-        observations = _probe_observations(self.model)
-        if observations is None:
+        probe = _probe_observations(self.model)
+        if probe is None:
             return
-        choice = self.input_normalization
-        if not choice.frames_checked:
-            choice.frames_checked = True
+        observations, full = probe
+        if self.choice_pending:
+            self.choice_pending = False
             frames = {"": observations} if isinstance(observations, th.Tensor) else observations
-            choice.revisit(frames=frames)
-        self.blindness.run(observations)
+            self.input_normalization.revisit(frames=frames)
+        if self.blindness.run(observations, scheduled, full) or full:
+            self.check_pending = False
 
     def after_train(self, means: dict[str, float], gradient_steps: int) -> None:
         """After each ``train()`` call's gradient steps, with its logged means: stop on a non-finite one, watch the

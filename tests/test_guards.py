@@ -99,10 +99,10 @@ CASES = {
 }
 
 
-def learn_and_catch(model: VSimbaSAC, steps: int) -> list[str]:
+def learn_and_catch(model: VSimbaSAC, steps: int, **kwargs) -> list[str]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.learn(steps)
+        model.learn(steps, **kwargs)
     return [str(w.message) for w in caught if "VSimbaSAC" in str(w.message)]
 
 
@@ -214,7 +214,7 @@ def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_p
     run = model.guards.blindness.run
     monkeypatch.setattr(model, "_train_steps", train_steps)
     monkeypatch.setattr(
-        model.guards.blindness, "run", lambda obs: (checked.append((model._n_updates, bool(in_steps))), run(obs))
+        model.guards.blindness, "run", lambda *a: (checked.append((model._n_updates, bool(in_steps))), run(*a))[1]
     )
     model.learn(32)
     assert checked == [(0, False), (5, False), (10, False)]
@@ -225,8 +225,10 @@ def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_p
 
 def test_a_resumed_model_keeps_its_schedule_and_a_moved_one_checks_again(tmp_path, monkeypatch):
     """The schedule is saved with the model: loaded onto its own kind of env (a checkpoint's resume) it continues,
-    so the resumed run logs what the uninterrupted one logs; loaded onto another env it checks before its first
-    update there, once the new (empty) replay buffer holds BLINDNESS_MIN_TRANSITIONS (16) transitions."""
+    so the resumed run logs what the uninterrupted one logs, but it still looks at the frames before its first update
+    after the load (unlogged); loaded onto another env it checks before its first update there on the one transition
+    its new replay buffer holds (its observation and next observation), logged, and again on the full probe once the
+    buffer holds BLINDNESS_MIN_TRANSITIONS (16) transitions, which starts the new schedule."""
 
     class OtherSquare(GraySquare):
         pass
@@ -243,18 +245,57 @@ def test_a_resumed_model_keeps_its_schedule_and_a_moved_one_checks_again(tmp_pat
     model.learn(22)
     model.save(tmp_path / "model")
     checked = []
-    for env, want in (
-        (DummyVecEnv([lambda: GraySquare(3, patch=True)]), []),
-        (DummyVecEnv([lambda: OtherSquare(3, patch=True)]), [2 + 15]),
+    for env, want, logged, next_check in (
+        (DummyVecEnv([lambda: GraySquare(3, patch=True)]), [(2, False, False)], False, 10_000),
+        (DummyVecEnv([lambda: OtherSquare(3, patch=True)]), [(2, True, False), (2 + 15, True, True)], True, 10_017),
     ):
+        checked.clear()
         loaded = VSimbaSAC.load(tmp_path / "model", env=env)
         assert loaded._blindness_next_update == 10_000 and loaded._n_updates == 2
         run = loaded.guards.blindness.run
         monkeypatch.setattr(
-            loaded.guards.blindness, "run", lambda obs, m=loaded, r=run: (checked.append(m._n_updates), r(obs))
+            loaded.guards.blindness,
+            "run",
+            lambda obs, scheduled, full, m=loaded, r=run: (
+                checked.append((m._n_updates, scheduled, full)),
+                r(obs, scheduled, full),
+            )[1],
         )
         loaded.learn(20, reset_num_timesteps=False)
         assert checked == want
+        assert ("train/blind_pairs" in loaded.logger.name_to_value) is logged
+        assert loaded._blindness_next_update == next_check
+
+
+def test_a_model_moved_to_an_env_where_it_is_blind_warns_before_its_next_update(tmp_path):
+    """A named "channel" trained where it sees (a red square), loaded onto gray squares with training continued
+    (reset_num_timesteps=False: it trains after its first step there, on a replay buffer of one transition): the
+    check judges that transition's two frames and warns before the loaded model's next update, not once the buffer
+    holds BLINDNESS_MIN_TRANSITIONS."""
+
+    class RedSquare(GraySquare):
+        def _obs(self):
+            frame = super()._obs()
+            frame[:, frame[0] == 200] = np.array([230, 20, 20], np.uint8)[:, None]
+            return frame
+
+    model = VSimbaSAC(
+        "CnnPolicy",
+        DummyVecEnv([RedSquare]),
+        buffer_size=200,
+        batch_size=8,
+        learning_starts=20,
+        seed=0,
+        policy_kwargs=dict(SMALL, input_normalization="channel"),
+    )
+    assert not learn_and_catch(model, 22)
+    model.save(tmp_path / "model")
+    loaded = VSimbaSAC.load(tmp_path / "model", env=DummyVecEnv([lambda: GraySquare(3)]))
+    (message,) = learn_and_catch(loaded, 1, reset_num_timesteps=False)
+    assert loaded.replay_buffer.size() == 1 and loaded._n_updates == 2 + 1
+    assert "gives the same features to 100% of the pairs of frames that differ" in message
+    assert "at env step 23, before update 3)" in message
+    assert loaded.logger.name_to_value["train/blind_pairs"] == 1.0
 
 
 def test_observations_that_never_change_are_named():

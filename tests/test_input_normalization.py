@@ -11,7 +11,7 @@ import torch as th
 from gymnasium import spaces
 from helpers import DictImageEnv, RandomImageEnv
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
 
 from sb3_vsimba import VSimbaSAC
 from sb3_vsimba.torch_layers import (
@@ -405,6 +405,86 @@ def test_a_model_moved_to_a_single_channel_env_decides_again(tmp_path):
         trained.set_env(mono())
     assert isinstance(trained.policy.encoder.input_norm, FrameLayerNorm)
     assert trained.policy.encoder.input_norm.weight is weight
+
+
+def test_a_paper_model_loaded_onto_its_env_behind_a_grayscale_wrapper_decides_again(tmp_path):
+    """Trained by make_vsimba_env on the colour cartpole ("channel"), loaded onto the same id behind a grayscale
+    wrapper that keeps three channels (the same observation space, ids, env class and frame stack): the wrapper makes
+    another env signature, so the check is scheduled afresh, and before the first update there the near-gray frames
+    decide the choice again, to "frame", with a warning; the check then logs that it sees."""
+    from sb3_vsimba import make_vsimba_env
+    from sb3_vsimba.envs.registration import suite_info
+    from sb3_vsimba.guards import env_signature
+    from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
+
+    venv, gamma = make_vsimba_env(PAPER_ID, env_kwargs=dict(image_size=32))
+    trained = vsimba(venv, gamma=gamma)
+    assert trained.policy_kwargs["input_normalization"] == "channel"
+    trained.learn(22)
+    trained.save(tmp_path / "paper")
+    gray = VecReturnScaling(
+        VecPaddedFrameStack(
+            make_vec_env(lambda: Grayscale(gym.make(PAPER_ID, image_size=32), keep_channels=True), n_envs=1, seed=0),
+            3,
+            padding=suite_info(PAPER_ID).frame_padding,
+        ),
+        gamma=gamma,
+    )
+    assert gray.observation_space == venv.observation_space
+    assert env_signature(gray) != env_signature(venv) and "Grayscale" in env_signature(gray)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the channels alone do not show it
+        loaded = VSimbaSAC.load(tmp_path / "paper", env=gray)
+    assert loaded.policy_kwargs["input_normalization"] == "channel" and loaded._n_updates == 2
+    with pytest.warns(UserWarning, match=r"near-gray pixels of these frames \(100.0% .*decided again for this env"):
+        loaded.learn(1, reset_num_timesteps=False)
+    assert loaded._n_updates == 3 and loaded.policy_kwargs["input_normalization"] == "frame"
+    assert isinstance(loaded.policy.encoder.input_norm, FrameLayerNorm)
+    assert loaded.logger.name_to_value["train/blind_pairs"] == 0.0
+
+
+class VecGrayscale(VecEnvWrapper):
+    """The luminance in every channel, as a VecEnv wrapper: no env signature shows it."""
+
+    def _gray(self, obs: np.ndarray) -> np.ndarray:
+        luminance = np.tensordot([0.299, 0.587, 0.114], obs.astype(np.float32), axes=([0], [1]))
+        return np.repeat(np.round(luminance).astype(np.uint8)[:, None], 3, axis=1)
+
+    def reset(self):
+        return self._gray(self.venv.reset())
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info in infos:
+            if "terminal_observation" in info:
+                info["terminal_observation"] = self._gray(info["terminal_observation"][None])[0]
+        return self._gray(obs), rewards, dones, infos
+
+
+def test_a_model_resumed_on_frames_its_env_signature_misses_decides_again(tmp_path):
+    """The same ids, gym wrappers and frame stack, so the saved schedule continues (nothing logged off it), but a
+    VecEnv wrapper turns the frames gray: the frames are looked at before the first update after every load
+    regardless of the schedule, and the choice is decided again."""
+    from sb3_vsimba import VecPaddedFrameStack
+    from sb3_vsimba.guards import env_signature
+
+    def cartpole(gray: bool):
+        venv = make_vec_env(lambda: gym.make(PAPER_ID, image_size=32), n_envs=1, seed=0)
+        return VecPaddedFrameStack(VecGrayscale(venv) if gray else venv, 3)
+
+    colour = cartpole(gray=False)
+    trained = vsimba(colour)
+    trained.learn(22)
+    trained.save(tmp_path / "paper")
+    gray = cartpole(gray=True)
+    assert env_signature(gray) == env_signature(colour)
+    loaded = VSimbaSAC.load(tmp_path / "paper", env=gray)
+    assert loaded.policy_kwargs["input_normalization"] == "channel"
+    with pytest.warns(UserWarning, match="near-gray pixels of these frames.*decided again for this env, 'frame'"):
+        loaded.learn(1, reset_num_timesteps=False)
+    assert loaded.policy_kwargs["input_normalization"] == "frame"
+    assert loaded._blindness_next_update == trained._blindness_next_update == 10_000
+    assert "train/blind_pairs" not in loaded.logger.name_to_value  # off the schedule: warned, not logged
 
 
 def test_a_named_choice_is_kept_on_another_env(tmp_path):

@@ -298,6 +298,29 @@ def test_a_model_moved_to_an_env_where_it_is_blind_warns_before_its_next_update(
     assert loaded.logger.name_to_value["train/blind_pairs"] == 1.0
 
 
+def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
+    """DummyVecEnv: the chain of wrapper classes; SubprocVecEnv: the wrappers its workers' specs record (read once,
+    through get_attr at set-up). A wrapper changes the signature, the same pipeline built again does not."""
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from sb3_vsimba.guards import env_signature
+
+    def pendulum():
+        return gym.make("Pendulum-v1")
+
+    def wrapped():
+        return gym.wrappers.ClipAction(gym.make("Pendulum-v1"))
+
+    local = [env_signature(DummyVecEnv([make])) for make in (pendulum, wrapped, wrapped)]
+    assert local[0] != local[1] == local[2] and local[1].startswith("Pendulum-v1:ClipAction<TimeLimit<")
+    remote = []
+    for make in (pendulum, wrapped):
+        venv = SubprocVecEnv([make], start_method="fork")
+        remote.append(env_signature(venv))
+        venv.close()
+    assert remote[0] == "Pendulum-v1:;stack=None" and remote[1].endswith(":ClipAction;stack=None")
+
+
 def test_observations_that_never_change_are_named():
     class Constant(GraySquare):
         def step(self, action):

@@ -795,9 +795,13 @@ def per_key_input_normalization(
     if not isinstance(value, dict):
         image_input_normalization(value)  # refused here even without image keys
         return dict.fromkeys(image_keys, value)
-    if set(value) != set(image_keys):
+    missing, unknown = sorted(set(image_keys) - set(value)), sorted(set(value) - set(image_keys), key=str)
+    if missing or unknown:
+        problems = ([f"it misses the image keys {missing}"] if missing else []) + (
+            [f"{unknown} are not image keys of the observations"] if unknown else []
+        )
         raise InvalidValueError(
-            f"input_normalization={value!r} must name every image key of the observations once: "
+            f"input_normalization={value!r}: {'; '.join(problems)}. A dict names every image key once: "
             f"{sorted(image_keys)} (or pass one value for all of them)."
         )
     for mode in value.values():

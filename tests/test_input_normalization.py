@@ -366,15 +366,87 @@ def test_near_gray_frames_stacked_by_a_gym_wrapper_are_decided_again():
     assert isinstance(model.policy.encoder.input_norm, FrameLayerNorm)
 
 
-def test_auto_decides_per_image_key():
+def multi(env, **kwargs):
+    return VSimbaSAC("MultiInputPolicy", env, buffer_size=100, n_steps=1, seed=0, **kwargs)
+
+
+def assert_same_after_loading(model: VSimbaSAC, path, env) -> VSimbaSAC:
+    """Save, load onto ``env``, and check the input normalisations, their reason and the features came back."""
+    model.save(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = VSimbaSAC.load(path, env=env)
+    assert loaded.policy_kwargs["input_normalization"] == model.policy_kwargs["input_normalization"]
+    assert loaded._input_normalization_reason == model._input_normalization_reason
+    for key, encoder in loaded.policy.encoder.encoders.items():
+        assert type(encoder.input_norm) is type(model.policy.encoder.encoders[key].input_norm)
+    obs = {k: th.as_tensor(v) for k, v in env.reset().items()}
+    with th.no_grad():
+        th.testing.assert_close(loaded.policy.encoder(obs), model.policy.encoder(obs))
+    return loaded
+
+
+def test_auto_decides_per_image_key(tmp_path):
     """A colour key and a single-channel key of one paper env: the port's normalisation where the frames are colour,
     the brightness-keeping one where they are not; saved and loaded as a dict of one per key."""
     venv = paper_env(GrayAndColour, frame_stack=1)
-    model = VSimbaSAC("MultiInputPolicy", venv, buffer_size=100, n_steps=1, seed=0)
+    model = multi(venv)
     assert model.policy_kwargs["input_normalization"] == {"gray": "frame", "rgb": "channel"}
     encoders = model.policy.encoder.encoders
     assert isinstance(encoders["rgb"].input_norm, ChannelLayerNorm)
     assert isinstance(encoders["gray"].input_norm, FrameLayerNorm)
+    loaded = assert_same_after_loading(model, tmp_path / "auto", venv)
+    assert loaded.policy_kwargs["input_normalization"] == {"gray": "frame", "rgb": "channel"}
+    assert "gray: " in loaded._input_normalization_reason and "rgb: " in loaded._input_normalization_reason
+
+
+def test_a_named_dict_takes_effect_per_key_and_is_saved(tmp_path):
+    """``input_normalization={key: mode}`` names each image key's mode: each encoder gets its own (``"shift-l2"``'s
+    stem reads ``C + 1`` channels), ``"auto"`` decides nothing, and the dict comes back from a save and a load."""
+    venv = paper_env(GrayAndColour, frame_stack=1)
+    named = {"gray": "frame", "rgb": "shift-l2"}
+    model = multi(venv, policy_kwargs=dict(input_normalization=named))
+    assert model.policy_kwargs["input_normalization"] == named and model._input_normalization_reason is None
+    encoders = model.policy.encoder.encoders
+    assert isinstance(encoders["rgb"].input_norm, ShiftL2Norm) and encoders["rgb"].stem.in_channels == 3 + 1
+    assert isinstance(encoders["gray"].input_norm, FrameLayerNorm) and encoders["gray"].stem.in_channels == 1
+    assert model.policy.encoder.vector is None
+    loaded = assert_same_after_loading(model, tmp_path / "named", venv)
+    assert loaded.policy_kwargs["input_normalization"] == named
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        (
+            {"rgb": "frame"},
+            r"it misses the image keys \['gray'\]\. A dict names every image key once: \['gray', 'rgb'\]",
+        ),
+        (
+            {"rgb": "frame", "gray": "frame", "depth": "frame"},
+            r"\['depth'\] are not image keys of the observations\. A dict names every image key once",
+        ),
+        ({"RGB": "frame", "gray": "frame"}, r"it misses the image keys \['rgb'\]; \['RGB'\] are not image keys"),
+        (
+            {"rgb": "layer", "gray": "frame"},
+            r"input_normalization='layer' is not an image input normalisation: .*'frame'",
+        ),
+    ],
+)
+def test_a_dict_must_name_every_image_key_once_with_a_known_mode(value, message):
+    from sb3_vsimba.errors import InvalidValueError
+
+    with pytest.raises(InvalidValueError, match=message):
+        multi(paper_env(GrayAndColour, frame_stack=1), policy_kwargs=dict(input_normalization=value))
+
+
+def test_a_dict_may_not_name_a_vector_key():
+    from sb3_vsimba.errors import InvalidValueError
+
+    with pytest.raises(InvalidValueError, match=r"\['state'\] are not image keys of the observations"):
+        multi(
+            DummyVecEnv([DictImageEnv]), policy_kwargs=dict(input_normalization={"pixels": "frame", "state": "frame"})
+        )
 
 
 def test_a_model_moved_to_a_single_channel_env_decides_again(tmp_path):

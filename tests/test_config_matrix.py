@@ -142,15 +142,16 @@ def check_no_layer_norm(policy: VSimbaPolicy, kind: type) -> None:
 def check_input_normalization(value: bool | str) -> Callable[[VSimbaPolicy, type], None]:
     """The image encoders' input normalisation and the critic's action-embedding LayerNorm; on vectors the running
     statistics and shift-and-L2-norm. Everything else keeps its LayerNorms."""
-    expected = {True: "ChannelLayerNorm", False: None, "channel": "ChannelLayerNorm"}.get(value)
-    expected = expected or {"shift": "ShiftChannelLayerNorm", "frame": "FrameLayerNorm"}.get(value)
+    names = {"channel": "ChannelLayerNorm", "shift": "ShiftChannelLayerNorm", "frame": "FrameLayerNorm"}
+    expected = {True: "ChannelLayerNorm", False: None, "shift-l2": "ShiftL2Norm", **names}[value]
 
     def check(policy: VSimbaPolicy, kind: type) -> None:
         for encoder in image_encoders(policy):
             name = type(encoder.input_norm).__name__
-            assert (name if is_norm(encoder.input_norm) else None) == expected
+            assert (None if isinstance(encoder.input_norm, nn.Identity) else name) == expected
             assert is_norm(encoder.stem_norm)
-            assert encoder.stem.in_channels == IMAGE.shape[0] + (value == "shift")  # the shift adds a channel
+            # the shift's constant adds a channel
+            assert encoder.stem.in_channels == IMAGE.shape[0] + (value in ("shift", "shift-l2"))
         for heads in (policy.critic.q_networks.heads, policy.critic_target.heads):
             assert all(is_norm(head.action_embed[1]) is (value is not False) for head in heads)
             assert all(is_norm(head.trunk[1]) for head in heads)
@@ -261,6 +262,9 @@ OWN_EXTRACTOR_KEYWORD = {
     ImpalaPolicy: dict(channels=(8, 16)),
 }
 
+#: The image input normalisations named by ``input_normalization`` (a column each).
+IMAGE_MODES = ("channel", "shift", "frame", "shift-l2")
+
 #: The columns: the switch as policy keywords (or per policy), and what an accepting cell checks.
 COLUMNS: dict[str, tuple[dict[str, Any] | Callable[[type], dict[str, Any]], Callable[[VSimbaPolicy, type], None]]] = {
     "default": ({}, check_default),
@@ -269,7 +273,7 @@ COLUMNS: dict[str, tuple[dict[str, Any] | Callable[[type], dict[str, Any]], Call
     "(b) input_normalization=False": (dict(input_normalization=False), check_input_normalization(False)),
     **{
         f"input_normalization={mode!r}": (dict(input_normalization=mode), check_input_normalization(mode))
-        for mode in ("channel", "shift", "frame")
+        for mode in IMAGE_MODES
     },
     "(c) layer_norm_affine=False": (dict(layer_norm_affine=False), check_no_affine),
     "(d) use_residual=False": (dict(use_residual=False), check_no_residual),
@@ -307,7 +311,7 @@ BASELINE = {
     "(b) input_normalization=False": DRQ_NO.format(policy="{policy}", switch="input_normalization"),
     **{
         f"input_normalization={mode!r}": DRQ_NO.format(policy="{policy}", switch="input_normalization")
-        for mode in ("channel", "shift", "frame")
+        for mode in IMAGE_MODES
     },
     "(c) layer_norm_affine=False": DRQ_NO.format(policy="{policy}", switch="layer_norm_affine"),
     "(d) use_residual=False": DRQ_NO.format(policy="{policy}", switch="use_residual"),
@@ -335,7 +339,7 @@ EXPECTED: dict[tuple[type, str], str] = {
     **{
         (MlpPolicy, f"input_normalization={mode!r}"): rf"input_normalization='{mode}' names an image input "
         r"normalisation, .* \(SimbaStateExtractor, MlpPolicy\): pass True or 'auto'"
-        for mode in ("channel", "shift", "frame")
+        for mode in IMAGE_MODES
     },
     (MultiInputPolicy, "features_extractor_kwargs features_dim"): r"MultiInputPolicy: features_extractor_kwargs has "
     r"features_dim=64; .* Pass cnn_output_dim instead",
@@ -365,7 +369,7 @@ def test_every_switch_on_every_policy(no_orthogonal_init, capsys):
             f"\nconfiguration matrix: {len(POLICIES)} policies x {len(COLUMNS)} columns = {len(outcomes)} cells, "
             f"{accepted} accept, {len(outcomes) - accepted} refuse"
         )
-    assert (len(outcomes), accepted) == (95, 63)  # the counts docs/guide/sac_compat.md gives
+    assert (len(outcomes), accepted) == (100, 65)  # the counts docs/guide/sac_compat.md gives
 
 
 @pytest.mark.parametrize("action_dim", [1, 6])

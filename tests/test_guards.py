@@ -321,6 +321,31 @@ def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
     assert remote[0] == "Pendulum-v1:;stack=None" and remote[1].endswith(":ClipAction;stack=None")
 
 
+@pytest.mark.parametrize("optimize_memory_usage", [False, True])
+def test_a_frame_stacks_buffer_follows_handle_timeout_termination_and_the_scaler_its_horizon(optimize_memory_usage):
+    """docs/guide/reward_scaling.md's table: FrameStackReplayBuffer honours handle_timeout_termination=False (the TD
+    target stops at time limits, so the algorithm's return restarts there); only with optimize_memory_usage=True is
+    it dropped, with a warning (time limits bootstrap, and the return carries through them off the paper's envs)."""
+    from sb3_vsimba.buffers import FrameStackReplayBuffer
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = VSimbaSAC(
+            "CnnPolicy",
+            VecFrameStack(DummyVecEnv([lambda: GraySquare(1)]), 3, "first"),
+            buffer_size=100,
+            optimize_memory_usage=optimize_memory_usage,
+            replay_buffer_kwargs=dict(handle_timeout_termination=False),
+            policy_kwargs=SMALL,
+        )
+    dropped = [
+        w for w in caught if "handle_timeout_termination=False" in str(w.message) and "dropped" in str(w.message)
+    ]
+    assert isinstance(model.replay_buffer, FrameStackReplayBuffer) and len(dropped) == optimize_memory_usage
+    assert model.replay_buffer.handle_timeout_termination is optimize_memory_usage
+    assert model.reward_scaler.restart_on_truncation is not optimize_memory_usage
+
+
 def test_observations_that_never_change_are_named():
     class Constant(GraySquare):
         def step(self, action):

@@ -51,18 +51,18 @@ from stable_baselines3.common import preprocessing
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 from torch.func import functional_call, grad_and_value, vjp
-from torch.nn import functional as F
 from torch.optim.adam import adam
 
 from sb3_vsimba.buffers import FrameStackReplayBuffer
-from sb3_vsimba.distributional import categorical_td_target, edge_mass
+from sb3_vsimba.distributional import edge_mass
 from sb3_vsimba.errors import InvalidValueError
 from sb3_vsimba.torch_layers import VSimbaEncoder
 
 if TYPE_CHECKING:
     from sb3_vsimba.vsimba_sac import VSimbaSAC
 
-#: ``torch.compile`` keyword arguments of the captured step (tests swap the backend for a cheaper one).
+#: ``torch.compile`` keyword arguments of the captured step (``TORCH_COMPILE_OVERRIDE_BACKENDS`` can override the
+#: backend).
 COMPILE_KWARGS: dict[str, Any] = dict(backend="inductor", fullgraph=True, dynamic=False)
 #: Gradient steps run compiled before the CUDA graph is recorded (the first compiles, the second settles memory).
 CUDA_GRAPH_WARMUP = 2
@@ -97,19 +97,20 @@ def check_supported(model: VSimbaSAC) -> None:
     for optimizer in optimizers:
         if optimizer is not None and type(optimizer) not in (th.optim.Adam, th.optim.AdamW):
             raise InvalidValueError(
-                f"VSimbaSAC(compile='update') steps the optimisers inside the captured step with torch.optim's "
-                f"functional Adam, but this model has a {type(optimizer).__name__}: pass "
+                f"VSimbaSAC(compile='update') steps the optimisers inside the captured step with the Adam(W) kernels, "
+                f"but this model has a {type(optimizer).__name__}: pass "
                 f"policy_kwargs=dict(optimizer_class=th.optim.AdamW) (the paper's) or Adam, or {fix}."
             )
         if optimizer is not None and any(group.get("differentiable") for group in optimizer.param_groups):
             raise InvalidValueError(
-                f"VSimbaSAC(compile='update') cannot step a differentiable={True} optimiser: {fix}."
+                f"VSimbaSAC(compile='update') cannot step an optimiser with differentiable=True: {fix}."
             )
 
 
 def shift_images(images: th.Tensor, shifts: th.Tensor) -> th.Tensor:
     """:func:`~sb3_vsimba.augmentations.random_shift` with the offsets given: ``shifts`` ``(B, 2)`` in
-    ``[-pad, pad]`` (rows, columns), the edges replicated. The same gather, so the same result for the same offsets.
+    ``[-pad, pad]`` (rows, columns), the edges replicated. The same gather, so the same result for the same offsets;
+    written out because ``random_shift`` draws its offsets itself, and the captured step reads them from its buffers.
 
     :param images: ``(B, C, H, W)`` batch
     :param shifts: ``(B, 2)`` integer offsets
@@ -125,7 +126,8 @@ def shift_images(images: th.Tensor, shifts: th.Tensor) -> th.Tensor:
 
 def squashed_gaussian(mean: th.Tensor, log_std: th.Tensor, noise: th.Tensor, epsilon: float) -> tuple[th.Tensor, ...]:
     """:meth:`~sb3_vsimba.policies.VSimbaActor.action_log_prob_from_features` with its standard normal ``noise``
-    given: the actions ``tanh(mean + noise * std)`` and their tanh-corrected log-probabilities.
+    given (that method draws it, the captured step reads it from its buffers): the actions
+    ``tanh(mean + noise * std)`` and their tanh-corrected log-probabilities.
 
     :param mean: ``(B, A)`` pre-tanh means
     :param log_std: ``(B, A)`` log standard deviations
@@ -151,7 +153,7 @@ class _Root(nn.Module):
 
 
 class _GroupState(NamedTuple):
-    """An optimiser param group's tensors for the functional Adam: the optimiser's own state tensors."""
+    """An optimiser param group's parameter names and its own state tensors, for the step inside the graph."""
 
     params: list[str]
     exp_avgs: list[th.Tensor]
@@ -478,7 +480,10 @@ class CapturedUpdate:
         next_actor_features = self._call(params, policy.actor_features, next_observations, next_features)
         mean, log_std = self._call(params, actor.dist_params, actor._own(next_actor_features))
         next_actions, next_log_prob = squashed_gaussian(mean, log_std, draws.target_noise, actor.action_dist.epsilon)
-        target = self._target(params, next_features, next_actions, next_log_prob, batch, discounts, alpha)
+        sampled = (next_actions, next_log_prob)
+        target = self._call(
+            params, model._critic_target, next_features, batch.rewards, discounts, batch.dones, alpha, None, sampled
+        )
 
         def critic_loss(q_params: dict[str, th.Tensor], critic_features: th.Tensor) -> th.Tensor:
             return self._call({**params, **q_params}, model._critic_loss_to, critic_features, batch.actions, target)
@@ -510,29 +515,6 @@ class CapturedUpdate:
         if isinstance(observations, dict):
             return {k: shift_images(v, shifts[k] - pad) if k in shifts else v for k, v in observations.items()}
         return shift_images(observations, shifts[""] - pad) if "" in shifts else observations
-
-    def _target(
-        self,
-        params: dict[str, th.Tensor],
-        next_features: th.Tensor,
-        next_actions: th.Tensor,
-        next_log_prob: th.Tensor,
-        batch: ReplayBufferSamples,
-        discounts: th.Tensor,
-        alpha: th.Tensor,
-    ) -> th.Tensor:
-        """``VSimbaSAC._critic_target`` for the sampled next actions."""
-        target_heads = self.model.critic_target
-        next_outputs = self._call(params, target_heads, next_features, next_actions)
-        entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
-        if self.model.critic.q_networks.categorical:
-            lowest = target_heads.expected(next_outputs).argmin(dim=0)
-            next_logits = next_outputs[lowest, th.arange(lowest.shape[0], device=lowest.device)]
-            next_probs = F.softmax(next_logits, dim=-1)
-            support = self.model.critic.q_networks.support
-            return categorical_td_target(batch.rewards, discounts, batch.dones, next_probs, entropy_bonus, support)
-        next_q = target_heads.expected(next_outputs).min(dim=0).values.unsqueeze(-1)
-        return batch.rewards + discounts * (1.0 - batch.dones) * (next_q + entropy_bonus)
 
     def _adam(
         self,

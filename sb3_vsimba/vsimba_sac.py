@@ -96,12 +96,11 @@ class VSimbaSAC(PipelineMixin, SAC):
         normalisation, never adds to it). ``False``: the algorithm adds none (the env's own normalisation, if any,
         applies as in SB3's SAC). Rewards are stored raw and scaled when sampled; the statistics are saved with the
         model. Its return restarts where the TD target stops (:func:`sb3_vsimba.guards.scaler_restart_rule`)
-    :param compile: ``True``: compile the networks with ``torch.compile`` (through ``nn.Module.compile``, so
-        parameter names and saved models are unchanged), the step around them eager. ``"update"``: the whole gradient
-        step as one compiled function, optimiser steps included, on CUDA replayed as a CUDA graph
-        (:class:`~sb3_vsimba.compiled_update.CapturedUpdate`; refused for gSDE and optimisers other than Adam(W)).
-        Where each pays: docs/guide/speed.md, "Compiled updates". Where ``torch.compile`` cannot run a warning says so
-        and the update stays eager.
+    :param compile: ``True``: compile the networks (``nn.Module.compile``: parameter names and saved models unchanged),
+        the step around them eager. ``"update"``: the whole gradient step as one compiled function, optimiser steps
+        included, on CUDA replayed as a CUDA graph (:class:`~sb3_vsimba.compiled_update.CapturedUpdate`; refused for
+        gSDE and optimisers other than Adam(W)). Where each pays: docs/guide/speed.md, "Compiled updates". Where
+        ``torch.compile`` cannot run a warning says so and the update stays eager.
     :param overlap_env: run each update while the VecEnv's workers step (:class:`~sb3_vsimba.pipeline.PipelineMixin`):
         the update does not see the transition in flight. ``"auto"``: on when the envs step in ``SubprocVecEnv``
         workers, decided at each ``learn()`` (:meth:`~sb3_vsimba.pipeline.PipelineMixin.overlaps_env_steps`);
@@ -259,9 +258,8 @@ class VSimbaSAC(PipelineMixin, SAC):
             self._compile_networks()
 
     def _compile_networks(self) -> None:
-        """``torch.compile`` the encoder, the actor's trunk and the critic heads (online and target) in place, or
-        (``compile="update"``) capture the whole gradient step, after checking on a tiny function that
-        ``torch.compile`` works on this device; otherwise warn and stay eager."""
+        """``torch.compile`` the networks in place (``compile=True``) or capture the whole gradient step (``"update"``),
+        after checking on a tiny function that ``torch.compile`` works on this device; otherwise warn and stay eager."""
         if self.compile == "update":
             check_supported(self)  # refused before any work, with or without a compiler
         try:
@@ -450,15 +448,19 @@ class VSimbaSAC(PipelineMixin, SAC):
         dones: th.Tensor,
         alpha: th.Tensor,
         next_actor_features: th.Tensor | None = None,
+        sampled: tuple[th.Tensor, th.Tensor] | None = None,
     ) -> th.Tensor:
         """The soft TD target of the current actor and temperature and the target head (docs/recipe.md, Losses): the
         projected categorical distribution ``(B, n_atoms)``, or the scalar target ``(B, 1)`` of the MSE critic.
         ``next_actor_features`` are the actor's own encoder's (``share_features_extractor=False``), else
-        ``next_features`` serve both."""
+        ``next_features`` serve both. ``sampled``: the next actions and their log-probabilities if the caller drew
+        them (``compile="update"`` reads its noise from buffers), else they are drawn here."""
         q_networks = self.critic.q_networks
         actor_features = next_features if next_actor_features is None else next_actor_features
         with th.no_grad():
-            next_actions, next_log_prob = self.actor.action_log_prob_from_features(actor_features)
+            if sampled is None:
+                sampled = self.actor.action_log_prob_from_features(actor_features)
+            next_actions, next_log_prob = sampled
             next_outputs = self.critic_target(next_features, next_actions)
             entropy_bonus = -alpha * next_log_prob.unsqueeze(-1)
             if q_networks.categorical:

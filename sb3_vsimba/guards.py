@@ -7,8 +7,8 @@ before and after each ``train()`` call; nothing here runs inside a gradient step
   trains on, per image key, and decided again on another env (docs/recipe.md, "Input normalisation: paper, port and
   package").
 - The blindness check: whether frames that differ give features that differ, per image encoder, on un-augmented
-  replay observations, before the first update and every :data:`BLINDNESS_CHECK_INTERVAL` updates
-  (docs/guide/diagnostics.md).
+  replay observations, before the first update after set-up, ``load`` or ``set_env`` and every
+  :data:`BLINDNESS_CHECK_INTERVAL` updates (docs/guide/diagnostics.md).
 - Reward scaling: whether the algorithm scales the rewards, the support bound, where the scaler's return restarts,
   and the refusal of nested normalisers (docs/guide/reward_scaling.md).
 - The target-clipping watch and its advice; the stop on non-finite training values; the memory-optimisation checks
@@ -48,11 +48,12 @@ from sb3_vsimba.torch_layers import (
 )
 from sb3_vsimba.vec_env import RewardScaler, VecReturnScaling
 
-#: Updates between two blindness checks; the first runs before the first update after set-up or a new env.
+#: Updates between two scheduled blindness checks; the first runs before the first update on a new env.
 BLINDNESS_CHECK_INTERVAL = 10_000
 #: Observations sampled from the replay buffer for a blindness check: every pair of them is compared.
 BLINDNESS_PROBES = 32
-#: Transitions the replay buffer must hold before a due check runs (a loaded model's new buffer starts empty).
+#: Transitions the replay buffer must hold for the full probe; with fewer, a check compares sampled transitions'
+#: observations and next observations (the scheduled check then waits for the full probe).
 BLINDNESS_MIN_TRANSITIONS = 16
 #: Share of the probe's differing frame pairs that get the same features at or above which the check warns.
 BLIND_PAIRS_WARNING = 0.1

@@ -204,6 +204,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "encoder in CPU chunks": dict(chunk_samples=6),
     "learning-rate schedule": dict(learning_rate=lambda progress: 1e-3 * progress),
     "frames as tensors": dict(env=lambda: stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu")),
+    "prefetched batches, frames as tensors": dict(
+        env=lambda: stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu"), prefetch=True, train_freq=2
+    ),
 }
 
 

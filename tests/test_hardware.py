@@ -77,7 +77,9 @@ def test_collect_hardware_on_this_cpu(one_torch_thread):
     assert versions["numpy"] == np.__version__ and versions["sb3-vsimba"] == sb3_vsimba.__version__
     assert segment["os"] == platform.platform() and segment["host"] == socket.gethostname()
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", segment["recorded_at"])
-    software = f"sb3-vsimba {sb3_vsimba.__version__}, torch {th.__version__}" + (f", CUDA {th.version.cuda}" if th.version.cuda else "")
+    software = f"sb3-vsimba {sb3_vsimba.__version__}, torch {th.__version__}" + (
+        f", CUDA {th.version.cuda}" if th.version.cuda else ""
+    )
     cpus = f"{os.cpu_count()} CPUs" if usable in (None, os.cpu_count()) else f"{usable} of {os.cpu_count()} CPUs"
     assert describe_hardware(segment)[:2] == [f"cpu {segment['device_name']}", f"{cpus}, 1 torch thread"]
     assert describe_hardware(segment)[-1].startswith(software)

@@ -171,6 +171,11 @@ class _Draws(NamedTuple):
     target_noise: th.Tensor
 
 
+def _modules_of(root: nn.Module) -> tuple[tuple[str, int], ...]:
+    """Every module of ``root`` by name and identity: what the traced step and its CUDA graphs were made from."""
+    return tuple((name, id(module)) for name, module in root.named_modules())
+
+
 class CapturedUpdate:
     """One gradient step of a :class:`~sb3_vsimba.vsimba_sac.VSimbaSAC` (its ``_train_steps`` loop body) as one
     compiled function, with the optimisers stepped inside it (module docstring).
@@ -187,6 +192,7 @@ class CapturedUpdate:
         self.model = model
         self.log_keys = list(log_keys)
         self._root = _Root(model.policy)
+        self._modules = _modules_of(self._root)
         names = {id(p): name for name, p in self._root.named_parameters()}
         self._encoder_names = [names[id(p)] for p in model.critic.features_extractor.parameters()]
         self._q_names = [names[id(p)] for p in model.critic.q_networks.parameters()]
@@ -342,6 +348,12 @@ class CapturedUpdate:
         :return: per step, the logged scalars (``log_keys``) as one tensor
         """
         model = self.model
+        if _modules_of(self._root) != self._modules:
+            # A module was replaced in place (the guards' switch of an input normalisation, after set_env or load):
+            # the traced step and its CUDA graphs would go on computing the old one.
+            use_graph = self.use_graph
+            self.__init__(model, self.log_keys)  # type: ignore[misc]
+            self.use_graph = use_graph
         self.set_learning_rates()
         with self._gathering():
             batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())

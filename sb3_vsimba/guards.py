@@ -347,6 +347,18 @@ def stored_transitions(model: SAC) -> int:
     return 0 if buffer is None else buffer.size() * buffer.n_envs
 
 
+def _current_frames(model: SAC) -> dict[str, th.Tensor] | None:
+    """The observations the envs gave last, as the replay buffer stores them (before a ``VecNormalize``): the frames
+    of the current env, whatever the buffer still holds of the env before a ``set_env``. ``None`` before the first
+    reset."""
+    obs = model._last_original_obs if model._vec_normalize_env is not None else model._last_obs
+    if obs is None:
+        return None
+    if isinstance(obs, dict):
+        return {key: th.as_tensor(value) for key, value in obs.items()}
+    return {"": th.as_tensor(obs)}
+
+
 def _probe_observations(model: SAC) -> tuple[th.Tensor | dict[str, th.Tensor], bool] | None:
     """:data:`BLINDNESS_PROBES` un-augmented observations sampled from the replay buffer as ``train()`` sees them,
     and whether that is the full probe. While the buffer holds fewer than :data:`BLINDNESS_MIN_TRANSITIONS` (the first
@@ -873,7 +885,9 @@ class VSimbaGuards:
         observations, full = probe
         if self.choice_pending:
             self.choice_pending = False
-            frames = {"": observations} if isinstance(observations, th.Tensor) else observations
+            frames = _current_frames(self.model)
+            if frames is None:
+                frames = {"": observations} if isinstance(observations, th.Tensor) else observations
             self.input_normalization.revisit(frames=frames)
         if self.blindness.run(observations, scheduled, full) or full:
             self.check_pending = False

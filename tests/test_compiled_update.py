@@ -453,6 +453,41 @@ def test_cuda_graph_path_replays_static_tensors(monkeypatch):
     assert_same_training(*runs)
 
 
+def test_an_input_normalisation_switched_in_place_is_traced_and_recorded_again(monkeypatch):
+    """Moved to frames where its choice is blind (a paper env's colour frames, then the same env in gray), a model
+    switches its input normalisation in place before its next update (the guards). The step traced and recorded as
+    CUDA graphs before computes the old one: it is traced and recorded again (the stand-in recording of
+    test_cuda_graph_path_replays_static_tensors), and the switched model trains as the eager one does."""
+    from test_input_normalization import Grayscale, paper_env
+
+    recordings: list[int] = []
+
+    def record(self: CapturedUpdate, args: tuple[Any, ...]) -> tuple[Any, th.Tensor]:
+        recordings.append(self.model.num_timesteps)
+        output = th.empty(len(self.log_keys))
+        return SimpleNamespace(replay=lambda: output.copy_(self._step(*args))), output
+
+    monkeypatch.setattr(CapturedUpdate, "_record", record)
+    runs = []
+    for compile in (False, "update"):
+        with uncompiled():
+            settings = dict(buffer_size=200, batch_size=8, learning_starts=LEARNING_STARTS, seed=0, compile=compile)
+            model = VSimbaSAC("CnnPolicy", paper_env(), policy_kwargs=SMALL, **settings)
+            assert model.policy_kwargs["input_normalization"] == "channel"
+            if compile:
+                model._captured.use_graph = True
+            model.learn(LEARNING_STARTS + 4)
+            traced = model._captured
+            model.set_env(paper_env(Grayscale, keep_channels=True))
+            with pytest.warns(UserWarning, match="near-gray"):
+                model.learn(4, reset_num_timesteps=False)
+            assert model.policy_kwargs["input_normalization"] == "frame"
+        if compile:
+            assert model._captured is traced and recordings[-1] > LEARNING_STARTS + 4, recordings
+        runs.append(model)
+    assert_same_training(*runs)
+
+
 # --- gpu_check.sh ---------------------------------------------------------------------------------------------------
 
 

@@ -318,6 +318,19 @@ def test_near_gray_colour_frames_of_a_paper_env_are_decided_again_before_the_fir
     assert any(p is weight for group in model.critic.optimizer.param_groups for p in group["params"])
 
 
+def test_set_env_onto_gray_frames_decides_from_the_new_env_s_frames_not_the_buffer_s():
+    """Trained on a paper env's colour frames, then set_env onto the same env in gray: the buffer still holds colour
+    frames, but the choice is made on the frames of the env it now trains on, before its next update."""
+    model = vsimba(paper_env())
+    model.learn(24)
+    assert model.policy_kwargs["input_normalization"] == "channel"
+    model.set_env(paper_env(Grayscale, keep_channels=True))
+    with pytest.warns(UserWarning, match="near-gray"):
+        model.learn(2, reset_num_timesteps=False)
+    assert model.policy_kwargs["input_normalization"] == "frame"
+    assert isinstance(model.policy.encoder.input_norm, FrameLayerNorm)
+
+
 class ChannelStack(gym.Wrapper):
     """The last ``n`` frames concatenated along the channels, newest last, as a gym wrapper (not ``VecFrameStack``)
     stacks them: ``(n C, H, W)`` frames that no VecEnv wrapper describes."""

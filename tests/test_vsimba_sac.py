@@ -183,6 +183,10 @@ def test_augmentation_is_applied_in_the_update():
     encoder = model.policy.encoder
     hook = encoder.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
     model.replay_buffer.sample = lambda *args, **kwargs: batch
+    # The guards' look at the frames before the first update runs the encoder on un-augmented observations, outside
+    # the update: done before the hook, so that it sees the update's inputs only.
+    model.guards.before_train()
+    seen.clear()
     model.train(1, 8)
     hook.remove()
     obs, next_obs = seen[0], seen[1]

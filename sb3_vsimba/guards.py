@@ -82,12 +82,36 @@ def warn_on_paper_env_id(env: Any) -> None:
         )
 
 
+def describe_envs(env: VecEnv) -> list[tuple[str | None, str]]:
+    """Per env of the VecEnv its registered id (``None``: none) and its gym wrappers and env class, outermost first
+    (``"TimeLimit<OrderEnforcing<CartPoleEnv"``).
+
+    For envs in this process (``DummyVecEnv``) read from them. For envs in other processes (``SubprocVecEnv``
+    workers) read from each env's ``str()``, ``"<Wrapper<...<EnvClass<id>>...>"`` (gymnasium's, a string), not from
+    ``get_attr("spec")``: a spec is pickled to cross the pipe, and one that holds a wrapper's lambda
+    (``TransformReward(env, lambda r: ...)`` records it in the spec) cannot be, which ends the worker.
+
+    :param env: the model's VecEnv
+    """
+    base = env.unwrapped
+    if isinstance(base, DummyVecEnv):  # its envs live here: reading them costs nothing and races with nothing
+        return [(getattr(e.spec, "id", None), wrapper_chain(e)) for e in base.envs]
+    described = []
+    for text in env.env_method("__str__"):
+        parts = text.strip("<>").split("<")
+        if len(parts) >= 2 and not parts[-1].endswith(" instance"):
+            described.append((parts[-1], "<".join(parts[:-1])))
+        else:  # an env without a spec: "<EnvClass instance>"
+            described.append((None, "<".join([*parts[:-1], parts[-1].removesuffix(" instance")])))
+    return described
+
+
 def uses_paper_envs(env: VecEnv | None) -> bool:
     """Whether every env of the VecEnv is one of the package's ``vsimba/`` envs (the paper's suites).
 
     :param env: the model's VecEnv
     """
-    return env is not None and all(spec is not None and spec.id in ENV_IDS for spec in env.get_attr("spec"))
+    return env is not None and all(env_id in ENV_IDS for env_id, _ in describe_envs(env))
 
 
 def frame_stack_size(env: VecEnv | None) -> int | None:
@@ -249,7 +273,13 @@ class InputNormalizationChoice:
             # Saved before the input normalisation was a choice: those models used the channel LayerNorm.
             self._store(dict.fromkeys(image_spaces(model.observation_space), "channel"))
             model._input_normalization_reason = said = "a model saved before the choice existed used it"
-        if kwargs["input_normalization"] == "auto":
+        value = kwargs["input_normalization"]
+        if isinstance(value, dict) and "auto" in value.values():
+            raise InvalidValueError(
+                f"input_normalization={value!r}: 'auto' decides for every image key or for none. Pass "
+                "input_normalization='auto', or name a normalisation for each image key."
+            )
+        if value == "auto":
             chosen = {key: self._auto(key, space) for key, space in image_spaces(model.observation_space).items()}
             self._store({key: mode for key, (mode, _) in chosen.items()})
             model._input_normalization_reason = said = "; ".join(
@@ -320,24 +350,15 @@ def wrapper_chain(env: gym.Env) -> str:
 
 def env_signature(env: VecEnv | None) -> str | None:
     """What the blindness check's schedule was made for, saved with the model: per env its registered id and gym
-    wrappers (for envs in this process the whole chain of wrapper classes and the env's class; for
-    ``SubprocVecEnv`` workers those their spec records, as read at set-up through ``get_attr``), and the frame stack.
+    wrappers (:func:`describe_envs`: the chain of wrapper classes and the env's class, read at set-up), and the frame
+    stack.
     A model loaded onto envs with another signature checks on a new schedule; one resumed on its own envs keeps its
     schedule, so its logs are those of the run it continues. Either checks the frames before its first update after
     the load (:class:`VSimbaGuards`), which no signature can replace: a wrapper of the VecEnv, or an env's own
     options, may change the frames too."""
     if env is None:
         return None
-    specs = env.get_attr("spec")
-    base = env.unwrapped
-    if isinstance(base, DummyVecEnv):  # its envs live here: reading them costs nothing and races with nothing
-        parts = [f"{getattr(spec, 'id', None)}:{wrapper_chain(e)}" for spec, e in zip(specs, base.envs, strict=True)]
-    else:
-        parts = [
-            f"{getattr(spec, 'id', None)}:"
-            + "<".join(w.entry_point for w in reversed(getattr(spec, "additional_wrappers", ())))
-            for spec in specs
-        ]
+    parts = [f"{env_id}:{chain}" for env_id, chain in describe_envs(env)]
     return f"{','.join(parts)};stack={frame_stack_size(env)}"
 
 

@@ -299,8 +299,9 @@ def test_a_model_moved_to_an_env_where_it_is_blind_warns_before_its_next_update(
 
 
 def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
-    """DummyVecEnv: the chain of wrapper classes; SubprocVecEnv: the wrappers its workers' specs record (read once,
-    through get_attr at set-up). A wrapper changes the signature, the same pipeline built again does not."""
+    """The chain of wrapper classes, the same for envs in this process (DummyVecEnv) and in SubprocVecEnv workers
+    (read once, at set-up, from each env's str()). A wrapper changes the signature, the same pipeline built again does
+    not."""
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from sb3_vsimba.guards import env_signature
@@ -318,7 +319,22 @@ def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
         venv = SubprocVecEnv([make], start_method="fork")
         remote.append(env_signature(venv))
         venv.close()
-    assert remote[0] == "Pendulum-v1:;stack=None" and remote[1].endswith(":ClipAction;stack=None")
+    assert remote == local[:2]
+
+
+def test_a_subprocess_env_whose_spec_cannot_be_pickled_trains():
+    """gymnasium records a wrapper's arguments in the env's spec, a lambda included: such a spec cannot cross a
+    SubprocVecEnv's pipe, and a get_attr("spec") ends the worker. The guards read the envs without it."""
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    def doubled():
+        return gym.wrappers.TransformReward(gym.make("Pendulum-v1"), lambda reward: 2 * reward)
+
+    venv = SubprocVecEnv([doubled], start_method="fork")
+    model = VSimbaSAC("MlpPolicy", venv, buffer_size=100, learning_starts=10, batch_size=8, seed=0)
+    model.learn(12)
+    assert model._n_updates == 2 and all(process.is_alive() for process in venv.processes)
+    venv.close()
 
 
 @pytest.mark.parametrize("optimize_memory_usage", [False, True])

@@ -444,6 +444,10 @@ def test_a_named_dict_takes_effect_per_key_and_is_saved(tmp_path):
             {"rgb": "layer", "gray": "frame"},
             r"input_normalization='layer' is not an image input normalisation: .*'frame'",
         ),
+        (
+            {"rgb": "auto", "gray": "frame"},
+            r"'auto' decides for every image key or for none\. Pass input_normalization='auto', or name",
+        ),
     ],
 )
 def test_a_dict_must_name_every_image_key_once_with_a_known_mode(value, message):

@@ -41,7 +41,6 @@ resampled through ``torch.distributions`` at every step) and optimisers other th
 from __future__ import annotations
 
 import contextlib
-import math
 import warnings
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -53,9 +52,11 @@ from torch import nn
 from torch.func import functional_call, grad_and_value, vjp
 from torch.optim.adam import adam
 
+from sb3_vsimba.augmentations import shift_images
 from sb3_vsimba.buffers import FrameStackReplayBuffer
 from sb3_vsimba.distributional import edge_mass
 from sb3_vsimba.errors import InvalidValueError
+from sb3_vsimba.policies import squashed_gaussian
 from sb3_vsimba.torch_layers import VSimbaEncoder
 
 if TYPE_CHECKING:
@@ -105,39 +106,6 @@ def check_supported(model: VSimbaSAC) -> None:
             raise InvalidValueError(
                 f"VSimbaSAC(compile='update') cannot step an optimiser with differentiable=True: {fix}."
             )
-
-
-def shift_images(images: th.Tensor, shifts: th.Tensor) -> th.Tensor:
-    """:func:`~sb3_vsimba.augmentations.random_shift` with the offsets given: ``shifts`` ``(B, 2)`` in
-    ``[-pad, pad]`` (rows, columns), the edges replicated. The same gather, so the same result for the same offsets;
-    written out because ``random_shift`` draws its offsets itself, and the captured step reads them from its buffers.
-
-    :param images: ``(B, C, H, W)`` batch
-    :param shifts: ``(B, 2)`` integer offsets
-    :return: the shifted batch, ``channels_last``
-    """
-    batch, _, height, width = images.shape
-    device = images.device
-    rows = (th.arange(height, device=device).unsqueeze(0) + shifts[:, :1]).clamp_(0, height - 1)
-    cols = (th.arange(width, device=device).unsqueeze(0) + shifts[:, 1:]).clamp_(0, width - 1)
-    batch_index = th.arange(batch, device=device).view(batch, 1, 1)
-    return images[batch_index, :, rows.unsqueeze(2), cols.unsqueeze(1)].permute(0, 3, 1, 2)
-
-
-def squashed_gaussian(mean: th.Tensor, log_std: th.Tensor, noise: th.Tensor, epsilon: float) -> tuple[th.Tensor, ...]:
-    """:meth:`~sb3_vsimba.policies.VSimbaActor.action_log_prob_from_features` with its standard normal ``noise``
-    given (that method draws it, the captured step reads it from its buffers): the actions
-    ``tanh(mean + noise * std)`` and their tanh-corrected log-probabilities.
-
-    :param mean: ``(B, A)`` pre-tanh means
-    :param log_std: ``(B, A)`` log standard deviations
-    :param noise: ``(B, A)`` standard normal draws
-    :param epsilon: the tanh correction's ``1e-6``
-    :return: actions ``(B, A)`` and log-probabilities ``(B,)``
-    """
-    actions = th.tanh(mean + noise * log_std.exp())
-    log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
-    return actions, log_prob - th.log(1 - actions.square() + epsilon).sum(-1)
 
 
 class _Root(nn.Module):

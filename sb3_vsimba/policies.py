@@ -63,6 +63,24 @@ class UnscaledPixels:
         return super().extract_features(obs, features_extractor)  # type: ignore[misc]
 
 
+def squashed_gaussian(
+    mean: th.Tensor, log_std: th.Tensor, noise: th.Tensor, epsilon: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """Tanh-squashed Gaussian actions ``tanh(mean + noise * std)`` and their tanh-corrected log-probabilities, for
+    standard normal ``noise``: :meth:`VSimbaActor.action_log_prob_from_features` draws it, ``compile="update"`` reads it
+    from the buffers it drew it into (:mod:`sb3_vsimba.compiled_update`).
+
+    :param mean: ``(B, A)`` pre-tanh means
+    :param log_std: ``(B, A)`` log standard deviations
+    :param noise: ``(B, A)`` standard normal draws
+    :param epsilon: the tanh correction's ``1e-6`` (SB3's ``SquashedDiagGaussianDistribution.epsilon``)
+    :return: the actions ``(B, A)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``
+    """
+    actions = th.tanh(mean + noise * log_std.exp())
+    log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
+    return actions, log_prob - th.log(1 - actions.square() + epsilon).sum(-1)
+
+
 class VSimbaActor(UnscaledPixels, BasePolicy):
     """The V-Simba actor: ``ResidualMLP(features_dim, 128, 1 block)`` and a tanh-squashed Gaussian whose
     log-std is squashed into ``[-10, 2]`` (docs/recipe.md, Predictor heads). Deterministic actions are ``tanh(mean)``.
@@ -216,10 +234,7 @@ class VSimbaActor(UnscaledPixels, BasePolicy):
             latent = self.trunk(self._own(features))
             return self.action_dist.log_prob_from_params(self.mu(latent), self.log_std, latent_sde=latent)
         mean, log_std = self.dist_params(self._own(features))
-        noise = th.empty_like(mean).normal_()
-        actions = th.tanh(mean + noise * log_std.exp())
-        log_prob = (-0.5 * noise.square() - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
-        return actions, log_prob - th.log(1 - actions.square() + self.action_dist.epsilon).sum(-1)
+        return squashed_gaussian(mean, log_std, th.empty_like(mean).normal_(), self.action_dist.epsilon)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         return self._own(self.extract_features(obs, self.features_extractor))

@@ -34,11 +34,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 from torch.profiler import ProfilerActivity, profile
 
 from sb3_vsimba import VSimbaSAC
-from sb3_vsimba.augmentations import random_shift
+from sb3_vsimba.augmentations import random_shift, shift_images
 from sb3_vsimba.baselines import DrQv2Policy
 from sb3_vsimba.buffers import FrameStackReplayBuffer
-from sb3_vsimba.compiled_update import CapturedUpdate, shift_images, squashed_gaussian
+from sb3_vsimba.compiled_update import CapturedUpdate
 from sb3_vsimba.errors import InvalidValueError
+from sb3_vsimba.policies import squashed_gaussian
 
 REPO = Path(__file__).resolve().parents[1]
 #: Small heads for the V-Simba policies (the encoder keeps its paper's layers).
@@ -161,11 +162,12 @@ def train_both(make: Callable[[bool | str], VSimbaSAC], steps: int) -> tuple[VSi
     return eager, captured
 
 
-# --- the pieces written out ----------------------------------------------------------------------------------------
+# --- the random numbers drawn into buffers ---------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("shape", [(5, 9, 16, 16), (3, 3, 15, 17)])
 def test_shift_images_is_random_shift(shape):
+    """The captured step's shifts (``random_`` into its long buffers, then ``- pad``) are ``random_shift``'s draw."""
     images = th.randint(0, 256, shape, dtype=th.uint8)
     th.manual_seed(3)
     want = random_shift(images, 4)
@@ -175,6 +177,7 @@ def test_shift_images_is_random_shift(shape):
 
 
 def test_squashed_gaussian_is_the_actor_sampling():
+    """The captured step's noise (``normal_`` into a buffer shaped like the actions) is the actor's draw."""
     model = tiny()
     features = 3 * th.randn(64, model.policy.encoder.features_dim)
     th.manual_seed(1)

@@ -4,8 +4,7 @@ pipeline and Discount heuristic)."""
 import atexit
 import signal
 import weakref
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -33,18 +32,7 @@ class _IgnoringSignals:
     def __call__(self) -> gym.Env:
         for signum in WORKER_IGNORED_SIGNALS:
             signal.signal(signum, signal.SIG_IGN)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, WORKER_IGNORED_SIGNALS)  # blocked while the worker started
         return self.env_fn()
-
-
-@contextmanager
-def _blocked(signals: Sequence[signal.Signals]) -> Iterator[None]:
-    """Hold ``signals`` back from this thread (they are delivered afterwards), and from the processes it starts."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class SignalSafeSubprocVecEnv(SubprocVecEnv):
@@ -54,10 +42,10 @@ class SignalSafeSubprocVecEnv(SubprocVecEnv):
     Kubernetes pod's end): workers that die on the signal end the run at its next step, before the training
     process, which handles it, has written its checkpoint (:mod:`sb3_vsimba.checkpoints.preemption`). These workers
     leave the decision to the training process and end when it closes them, or when it dies (their pipe closes).
-    The signals are held back while the workers start and ignored from the first line they run; a worker forked by
-    a ``forkserver`` started before, without them held back, can still die on a signal in its first milliseconds.
-    An env still open when the interpreter exits is closed then (multiprocessing would end its workers with
-    ``SIGTERM``, which they ignore).
+    The signals are ignored from the first line a worker runs: one that arrives in the milliseconds before (as
+    the worker starts) still ends it. They are not held back while the workers start: a ``forkserver`` started then
+    would hold them back from every later worker, SB3's ``SubprocVecEnv``'s too. An env still open when the
+    interpreter exits is closed then (multiprocessing would end its workers with ``SIGTERM``, which they ignore).
     ``make_vsimba_env`` and ``sb3-vsimba train --vec-env subproc`` use it for ``SubprocVecEnv``.
 
     :param env_fns: the env factories, one per worker
@@ -65,8 +53,7 @@ class SignalSafeSubprocVecEnv(SubprocVecEnv):
     """
 
     def __init__(self, env_fns: list[Callable[[], gym.Env]], start_method: str | None = None) -> None:
-        with _blocked(WORKER_IGNORED_SIGNALS):
-            super().__init__([_IgnoringSignals(env_fn) for env_fn in env_fns], start_method)
+        super().__init__([_IgnoringSignals(env_fn) for env_fn in env_fns], start_method)
         if not _OPEN.registered:
             # Registered after multiprocessing's own exit handler, so it runs first: that handler ends the daemonic
             # workers with SIGTERM, which these ignore, and would then wait for them for ever.

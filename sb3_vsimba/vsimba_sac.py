@@ -339,7 +339,6 @@ class VSimbaSAC(PipelineMixin, SAC):
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
         self.guards.before_train()
-
         keys = self._log_keys()
         if self._captured is not None:
             rows = self._captured.train_steps(gradient_steps, batch_size)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 import warnings
 
 import gymnasium as gym
@@ -313,7 +314,8 @@ def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
         return gym.wrappers.ClipAction(gym.make("Pendulum-v1"))
 
     local = [env_signature(DummyVecEnv([make])) for make in (pendulum, wrapped, wrapped)]
-    assert local[0] != local[1] == local[2] and local[1].startswith("Pendulum-v1:ClipAction<TimeLimit<")
+    # TimeLimit's class may be rl-zoo's patched one (rl_zoo3.gym_patches, once rl-zoo is imported).
+    assert local[0] != local[1] == local[2] and re.match(r"Pendulum-v1:ClipAction<\w*TimeLimit<", local[1])
     remote = []
     for make in (pendulum, wrapped):
         venv = SubprocVecEnv([make], start_method="fork")

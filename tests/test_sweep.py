@@ -550,7 +550,14 @@ def test_an_interrupted_train_that_exits_0_is_retried_not_done(tmp_path, monkeyp
         while not _checkpoint_written(run, 125):
             assert not attempt.done() and time.monotonic() < deadline, attempt.result()
             time.sleep(0.05)
-        os.kill(read_json(run.folder / RUN_FILE)["pid"], signal.SIGINT)
+        pid = read_json(run.folder / RUN_FILE)["pid"]
+        # Python drops a KeyboardInterrupt raised inside a weakref callback ("Exception ignored in ..."), and the train
+        # goes on: interrupt it again until rl-zoo saves its model.
+        while not attempt.done() and "Saving to" not in (run.folder / LOG_FILE).read_text():
+            os.kill(pid, signal.SIGINT)
+            until = time.monotonic() + 5
+            while time.monotonic() < until and "Saving to" not in (run.folder / LOG_FILE).read_text():
+                time.sleep(0.05)
         with pytest.raises(RunFailed, match=r"train exited with code 0 at \d+ of 300 agent steps"):
             attempt.result(timeout=120)
     assert VSimbaSAC.load(run.run_dir / "vsimba-dmc-cartpole-balance-v0.zip").num_timesteps < 300

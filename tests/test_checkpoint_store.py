@@ -461,3 +461,106 @@ def test_rotation_makes_its_renames_durable_before_it_deletes_anything(tmp_path,
     assert rotation.index("rmtree") > 1 and rotation.index("unlink chunk") > rotation.index("rmtree")
     assert rotation[-1] == f"fsync {store.CHUNK_DIR}"
     assert [c.num_timesteps for c in find_checkpoints(folder)] == [60]
+
+
+def test_a_second_learn_continues_the_add_count_of_sb3_s_buffers(tmp_path):
+    """The add after the last step of a learn() is counted at its rollout's end, so the next learn() (the same run
+    going on) finds the buffer as the count left it: its first checkpoint writes the rows added since the previous
+    one, not every row again."""
+    model = SAC(
+        "MlpPolicy", pendulums(1), buffer_size=40, learning_starts=10, batch_size=8, policy_kwargs=dict(net_arch=[8]),
+        seed=4,
+    )  # fmt: skip
+    callback = ResumableCheckpointCallback(20, tmp_path, keep_last=3, episode_end_wait=0)
+    model.learn(21, callback=callback)
+    model.learn(20, callback=callback, reset_num_timesteps=False)
+    checkpoints = find_checkpoints(tmp_path)
+    assert [c.num_timesteps for c in checkpoints] == [20, 40]
+    assert new_chunks(checkpoints, "actions")[1] == 20 + 2  # the 20 adds and the rows beside the head
+
+
+def test_a_one_row_sb3_buffer_is_written_whole_at_each_checkpoint(tmp_path):
+    """Each add of a 1-row buffer rewrites its only row without moving pos: no count of adds can follow it, and
+    each checkpoint holds the row as it was at its snapshot."""
+    model = SAC(
+        "MlpPolicy", pendulums(1), buffer_size=1, learning_starts=5, batch_size=1, policy_kwargs=dict(net_arch=[8]),
+        seed=5,
+    )  # fmt: skip
+    callback = RecordingPickles(10, tmp_path / "checkpoints", keep_last=3, episode_end_wait=0)
+    model.learn(31, callback=callback)
+    kept = find_checkpoints(tmp_path / "checkpoints")
+    assert [c.num_timesteps for c in kept] == [10, 20, 30]
+    for checkpoint in kept:
+        assert_same(buffer_data(read_replay_buffer(checkpoint.path)), buffer_data(pickled(tmp_path, checkpoint)))
+
+
+def test_a_checkpoint_that_cannot_be_read_for_a_moment_is_not_rotated_away_with_its_chunks(tmp_path, monkeypatch):
+    """Rotation lists the folder again after the commit: a read of the new checkpoint that fails for a moment (an
+    EIO, an NFS hiccup) must not drop it from the kept ones, whose chunks alone survive the clean-up; at the next
+    start, a manifest that cannot be read spares every chunk."""
+    from sb3_vsimba.checkpoints import layout
+
+    folder = tmp_path / "checkpoints"
+    check, flaky = layout._check_manifest, {"name": "checkpoint_40_steps"}
+
+    def failing_once(path: Path, replay: bool = True) -> Any:
+        if path.name == flaky.get("name"):
+            flaky.clear()
+            return None, "manifest.json cannot be read ([Errno 5] Input/output error)"
+        return check(path, replay)
+
+    monkeypatch.setattr(layout, "_check_manifest", failing_once)
+    model = make_model(make_env())
+    model.learn(41, callback=ResumableCheckpointCallback(20, folder, keep_last=1, episode_end_wait=0))
+    assert not flaky, "the listing was not made to fail"
+    (kept,) = find_checkpoints(folder)
+    assert kept.num_timesteps == 40
+    assert read_replay_buffer(kept.path).pos == 40  # every chunk it names is there
+
+    (kept.path / "manifest.json").rename(kept.path / "manifest.moved")  # unreadable at the next start
+    chunks = sorted((folder / store.CHUNK_DIR).iterdir())
+    callback = ResumableCheckpointCallback(20, folder, keep_last=1, episode_end_wait=0)
+    make_model(make_env()).learn(1, callback=callback)
+    assert sorted((folder / store.CHUNK_DIR).iterdir()) == chunks
+
+
+def test_missing_chunks_and_parity_files_are_rebuilt_when_training_starts(tmp_path):
+    """A chunk or a parity file gone from a kept checkpoint halves its group's redundancy: it is rebuilt from the
+    group, with a warning, when training starts on the folder, not only when a resume happens to read it."""
+    folder = tmp_path / "checkpoints"
+    model = make_model(make_env())
+    callback = ResumableCheckpointCallback(20, folder, keep_last=2, episode_end_wait=0)
+    model.learn(41, callback=callback)
+    newest = find_checkpoints(folder)[-1]
+    group, members = next((g, m) for g, m in sorted(newest.manifest["parity"].items()) if "frames" in g)
+    other_group = next(g for g in sorted(newest.manifest["parity"]) if g != group)
+    gone = {name: (folder / name).read_bytes() for name in (members[0], other_group)}
+    for name in gone:
+        (folder / name).unlink()
+    with pytest.warns(UserWarning, match="rebuilt from its parity group") as warned:
+        model.learn(1, callback=callback, reset_num_timesteps=False)
+    assert len([w for w in warned if "rebuilt" in str(w.message)]) == 2
+    for name, data in gone.items():
+        assert (folder / name).read_bytes() == data
+
+
+def test_a_run_resumed_from_a_layout_2_checkpoint_goes_on_writing_only_what_it_adds(tmp_path):
+    """Checkpoints written before the parity files (layout 2: no sequence, no parity) resume bitwise, and the next
+    checkpoint builds on their chunks instead of writing every row again, which a preemption right after the resume
+    could not fit into its grace period."""
+    total, crash = 170, 150
+    reference, _ = train_run(tmp_path / "ref", total)
+    train_run(tmp_path / "run", total, stop_at=crash)
+    folder = tmp_path / "run" / "checkpoints"
+    for checkpoint in find_checkpoints(folder):
+        manifest = dict(checkpoint.manifest, format_version=2)
+        for group in manifest.pop("parity"):
+            del manifest["chunks"][group]
+            (folder / group).unlink(missing_ok=True)
+        del manifest["sequence"]
+        (checkpoint.path / "manifest.json").write_text(json.dumps(manifest))
+    old = find_checkpoints(folder)[-1]
+    resumed, _ = train_run(tmp_path / "run", total, resumed=True)
+    assert_same(snapshot(resumed), snapshot(reference))
+    written = [c for c in find_checkpoints(folder) if c.num_timesteps > old.num_timesteps]
+    assert written and set(written[0].manifest["chunks"]) & set(old.manifest["chunks"]), "every row written again"

@@ -10,6 +10,7 @@ import pickle
 import shutil
 import threading
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from sb3_vsimba.checkpoints.layout import (
     STATE_FILE,
     TMP_PREFIX,
     VEC_NORMALIZE_FILE,
+    Checkpoint,
     CheckpointFolderInUseError,
     InsufficientDiskSpaceError,
     _fsync,
@@ -47,7 +49,9 @@ from sb3_vsimba.checkpoints.layout import (
     _torch_variables,
     check_disk_space,
     find_checkpoints,
+    missing_chunks,
     next_sequence,
+    readable_manifests,
     rotate,
 )
 from sb3_vsimba.checkpoints.preemption import PreemptionSignals, stop_if_preempted
@@ -192,8 +196,16 @@ class ResumableCheckpointCallback(BaseCallback):
             if self.verbose:
                 print(f"Removing the incomplete checkpoint {stale}")
             shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
-        # Chunks of a killed writer, which no manifest names.
-        self._store.collect_garbage([checkpoint.manifest for checkpoint in find_checkpoints(self.save_path)])
+        # Chunks of a killed writer, which no manifest names; none deleted while a manifest cannot be read.
+        manifests = readable_manifests(self.save_path)
+        if manifests is not None:
+            self._store.collect_garbage(manifests)
+        for checkpoint in find_checkpoints(self.save_path):
+            for name in missing_chunks(checkpoint):  # rebuilt from their groups now, while the others are intact
+                try:
+                    store.read_chunk(checkpoint.path, checkpoint.manifest, name)
+                except store.CorruptCheckpointError as error:  # a resume skips that checkpoint
+                    warnings.warn(f"{error}; a resume from {checkpoint.path.name} will skip it.", stacklevel=2)
         if self.check_disk:
             check_disk_space(self.save_path, self.model, self.keep_last + 1, replay_factor=self._replay_factor())
         self._sequence = next_sequence(self.save_path)
@@ -233,6 +245,11 @@ class ResumableCheckpointCallback(BaseCallback):
                 job.adds += 1
                 job.replay.wait_for_adds(job.adds)
         return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = getattr(self.model, "replay_buffer", None)
+        if buffer is not None:
+            store.count_adds(buffer)  # the rollout's last add, after its last step: before learn() may return
 
     def _on_rollout_start(self) -> None:
         stop_if_preempted(self)  # the step before this rollout is stored and its update done
@@ -417,7 +434,7 @@ class ResumableCheckpointCallback(BaseCallback):
             if job.replay is not None:
                 self._store.committed(job.replay)
             self.last_checkpoint = job.final
-            kept = rotate(self.save_path, self.keep_last)
+            kept = rotate(self.save_path, self.keep_last, Checkpoint(job.final, job.steps, manifest))
             self._store.collect_garbage([checkpoint.manifest for checkpoint in kept])
             if self.verbose:
                 print(f"Checkpoint at {job.steps} steps: {job.final}")

@@ -239,9 +239,25 @@ def _check_manifest(path: Path, replay: bool = True) -> tuple[dict[str, Any] | N
     return manifest, ""
 
 
-def _read_manifest(path: Path) -> dict[str, Any] | None:
-    """The manifest of a checkpoint folder if it is complete (see :func:`_check_manifest`)."""
-    return _check_manifest(path)[0]
+def missing_chunks(checkpoint: Checkpoint) -> list[str]:
+    """The replay chunks and parity files of a complete checkpoint that are missing or have the wrong size (each
+    rebuilt by its parity group when it is read)."""
+    root = checkpoint.path.parent
+    return [
+        name for name, (size, _) in checkpoint.manifest.get("chunks", {}).items() if _file_problem(root / name, size)
+    ]
+
+
+def readable_manifests(save_path: str | os.PathLike) -> list[dict[str, Any]] | None:
+    """The manifests of every checkpoint folder in ``save_path``, complete or not, or ``None`` if one cannot be
+    read: what the clean-up of unnamed chunks must spare."""
+    manifests = []
+    for path, _ in _checkpoint_folders(Path(save_path)):
+        try:
+            manifests.append(json.loads((path / MANIFEST).read_text()))
+        except (OSError, ValueError):
+            return None
+    return manifests
 
 
 def _checkpoint_folders(root: Path) -> Iterator[tuple[Path, int]]:
@@ -331,18 +347,20 @@ def _rename_out(path: Path) -> Path:
     return doomed
 
 
-def rotate(save_path: Path, keep_last: int) -> list[Checkpoint]:
+def rotate(save_path: Path, keep_last: int, newest: Checkpoint) -> list[Checkpoint]:
     """Delete all but the ``keep_last`` complete checkpoints written last, and the incomplete or damaged ones
-    written before the oldest of those; return the kept ones. The newest checkpoint is never deleted.
+    written before the oldest of those; return the kept ones. ``newest``, the checkpoint just written, is always
+    kept, even if the listing misses it (a read of its folder that failed for a moment).
 
     The deleted folders are first renamed out and the folder fsync'ed, then removed: after a power cut an old name
     never comes back without its files (or, once the caller deletes the unused chunks, without its chunks).
 
     :param save_path: the checkpoint folder
     :param keep_last: complete checkpoints to keep (at least 1)
+    :param newest: the checkpoint just written
     :return: the kept checkpoints, oldest first
     """
-    complete = find_checkpoints(save_path, warn=False)
+    complete = [c for c in find_checkpoints(save_path, warn=False) if c.path != newest.path] + [newest]
     kept = complete[-keep_last:]
     doomed = [checkpoint.path for checkpoint in complete[:-keep_last]]
     if kept:

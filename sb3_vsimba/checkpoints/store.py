@@ -211,7 +211,9 @@ def count_adds(buffer: Any, continuing: bool = True) -> None:
     seen = buffer.__dict__.get(ADDS_SEEN)
     moved = None if seen is None else (pos - seen[2]) % buffer.buffer_size
     unchanged = seen is not None and moved == 0 and full == seen[3] and _last_row(buffer) == seen[4]
-    if seen is None or (moved or 0) > 1 or (not continuing and not unchanged):
+    # No move but a new newest row: whole turns of the buffer (each add of a 1-row buffer is one), not countable.
+    wrapped = moved == 0 and not unchanged
+    if seen is None or (moved or 0) > 1 or wrapped or (not continuing and not unchanged):
         seen = [0 if seen is None else seen[0] + 1, 0, pos, full, b""]
     else:
         seen = [seen[0], seen[1] + moved, pos, full, b""]
@@ -656,13 +658,13 @@ def _read_chunk_file(checkpoint: Path, manifest: dict[str, Any], name: str) -> b
 
 
 def read_chunk(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:
-    """The bytes of a chunk of a checkpoint, checked against its size and checksum; a missing or damaged chunk is
-    rebuilt from the other files of its parity group (each checked too), and the rebuilt file written back in its
-    place, with a warning.
+    """The bytes of a chunk (or parity file) of a checkpoint, checked against its size and checksum; a missing or
+    damaged one is rebuilt from the other files of its parity group (each checked too), and the rebuilt file written
+    back in its place, with a warning.
 
     :param checkpoint: the checkpoint folder
     :param manifest: its manifest
-    :param name: the chunk's name, relative to the checkpoint's parent
+    :param name: the chunk's or parity file's name, relative to the checkpoint's parent
     :return: the bytes
     :raises CorruptCheckpointError: if the chunk differs and its group cannot rebuild it (another of its files is
         damaged too, or the checkpoint has no parity)
@@ -670,12 +672,13 @@ def read_chunk(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:
     try:
         return _read_chunk_file(checkpoint, manifest, name)
     except CorruptCheckpointError as damage:
-        group = next((g for g, members in manifest.get("parity", {}).items() if name in members), None)
+        groups = manifest.get("parity", {})
+        group = name if name in groups else next((g for g, members in groups.items() if name in members), None)
         if group is None:
             raise
         size, sha = manifest["chunks"][name]
         try:
-            files = [f for f in (group, *manifest["parity"][group]) if f != name]
+            files = [f for f in (group, *groups[group]) if f != name]
             others = [_read_chunk_file(checkpoint, manifest, f) for f in files]
         except CorruptCheckpointError as second:
             raise CorruptCheckpointError(
@@ -683,8 +686,8 @@ def read_chunk(checkpoint: Path, manifest: dict[str, Any], name: str) -> bytes:
                 name,
                 f"{damage.reason}, and its parity group cannot rebuild it: {second.file} {second.reason}",
             ) from damage
-        rebuilt = np.frombuffer(others[0], dtype=np.uint8).copy()
-        for other in others[1:]:
+        rebuilt = np.zeros(max(size, *(len(other) for other in others)), dtype=np.uint8)
+        for other in others:
             values = np.frombuffer(other, dtype=np.uint8)
             np.bitwise_xor(rebuilt[: values.size], values, out=rebuilt[: values.size])
         data = rebuilt[:size].tobytes()
@@ -753,15 +756,16 @@ def read_replay_buffer(checkpoint: str | os.PathLike, manifest: dict[str, Any] |
 
 def register_origin(buffer: Any, root: Path, manifest: dict[str, Any]) -> None:
     """Record that ``buffer`` was rebuilt from the checkpoint of ``manifest`` in ``root``, so that the next
-    checkpoint into ``root`` writes only the rows added since. Not for a checkpoint without parity (layout version
-    2): the next one then writes every row, with parity.
+    checkpoint into ``root`` writes only the rows added since (so that a preemption right after a resume still fits
+    its grace period). The chunks of a checkpoint of layout 2 have no parity: they go on without it until the
+    buffer overwrites their rows.
 
     :param buffer: the rebuilt buffer, as the model holds it
     :param root: the checkpoints' folder
     :param manifest: the checkpoint's manifest
     """
     rings = buffer_rings(buffer)
-    if rings is None or "parity" not in manifest:
+    if rings is None:
         return
     arrays = manifest["replay_buffer"]["arrays"]
     marks = {}
@@ -773,5 +777,5 @@ def register_origin(buffer: Any, root: Path, manifest: dict[str, Any]) -> None:
             weakref.ref(ring.storage), ring.length, ring.head, ring.count, spec["segments"], ring.epoch
         )
     chunks = {name: value for name, value in manifest["chunks"].items()}
-    groups = {group: list(members) for group, members in manifest["parity"].items()}
+    groups = {group: list(members) for group, members in manifest.get("parity", {}).items()}
     _ORIGINS[buffer] = (str(Path(root).resolve()), _Base(weakref.ref(buffer), marks, chunks, groups))

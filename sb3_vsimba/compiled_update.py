@@ -12,8 +12,11 @@ glue eager. Here the step is one function of tensors that ``torch.compile`` trac
 - the optimisers are stepped inside it on their own state tensors (``exp_avg``, ``exp_avg_sq``, ``step``), so
   ``optimizer.state_dict()``, ``save``/``load`` and checkpoints stay those of eager mode and interchangeable with it:
   a fused group (the paper's AdamW) by the fused kernel itself (:func:`fused_adam`, an operator the compiler calls in
-  place), any other by ``torch.optim``'s functional Adam in its capturable form. The learning rate is a tensor filled
-  from the param group at every ``train()`` call, so schedules change it without a recompilation;
+  place), any other by ``torch.optim``'s functional Adam in its capturable form;
+- what it reads of the model comes in as arguments: the learning rates, ``tau``, ``target_entropy``, ``gamma`` and a
+  fixed ``ent_coef`` as tensors filled at every ``train()`` call (schedules and changes between calls take effect
+  without a recompilation, in the CUDA graphs too), ``image_pad`` and the tanh correction's ``epsilon`` as constants
+  of the trace (a change traces and records the step anew);
 - the random numbers (the shifts of the augmentation, the actor's and the target's Gaussian noise) are drawn before
   the call, by the same calls in the same order as the eager step draws them, into static input buffers. The captured
   step so sees the eager step's numbers: after a seeded run the two modes differ by float reassociation only;
@@ -130,6 +133,18 @@ class _GroupState(NamedTuple):
     steps: list[th.Tensor]
 
 
+class _Values(NamedTuple):
+    """The model's values that the step reads and a user may change between ``train()`` calls, as tensors refilled at
+    every call: a CUDA graph would replay a Python number, or a tensor replaced since, as it was recorded."""
+
+    tau: th.Tensor
+    target_entropy: th.Tensor
+    #: The discount of batches without n-step ``discounts``.
+    gamma: th.Tensor
+    #: A fixed temperature (``ent_coef_tensor``, copied).
+    ent_coef: th.Tensor
+
+
 class _Draws(NamedTuple):
     """The random numbers of one gradient step, in the order the eager step draws them."""
 
@@ -173,8 +188,11 @@ class CapturedUpdate:
         self.use_graph = self._device.type == "cuda"
         self._step = th.compile(self._gradient_step, **COMPILE_KWARGS)
         self._static: tuple[ReplayBufferSamples, _Draws] | None = None
+        self._layout: tuple[Any, ...] = ()
         self._encoder_chunks = 1
         self._lrs: list[list[th.Tensor]] = []
+        dtype = next(model.actor.parameters()).dtype
+        self._values = _Values(*(th.zeros((), dtype=dtype, device=self._device) for _ in _Values._fields))
         self._graphs: dict[tuple[Any, ...], tuple[th.cuda.CUDAGraph, th.Tensor]] = {}
         self._graph_addresses: list[int] = []
         self._graph_pool: Any = None
@@ -235,9 +253,15 @@ class CapturedUpdate:
             for optimizer in self._optimizers()
         )
 
-    def set_learning_rates(self) -> None:
-        """Copy the param groups' learning rates (set by SB3's schedule) into the step's learning-rate tensors: one
-        fill per group and ``train()`` call, no recompilation."""
+    def set_values(self) -> None:
+        """Copy the param groups' learning rates (set by SB3's schedule) and the model's values of :class:`_Values`
+        into the step's tensors: one fill each per ``train()`` call, no recompilation, no host read."""
+        model, values = self.model, self._values
+        values.tau.fill_(model.tau)
+        values.target_entropy.fill_(float(model.target_entropy))
+        values.gamma.fill_(model.gamma)
+        if model.log_ent_coef is None:
+            values.ent_coef.copy_(model.ent_coef_tensor)
         optimizers = self._optimizers()
         if [len(o.param_groups) for o in optimizers] != [len(lrs) for lrs in self._lrs]:
             self._lrs = [
@@ -251,8 +275,10 @@ class CapturedUpdate:
         """The batch in the static input buffers, and this step's random numbers drawn into theirs, by the calls and
         in the order of the eager step (:func:`~sb3_vsimba.augmentations.random_shift` for the observations, then
         the next observations, per image key; the actor's noise; the target's)."""
-        if self._static is None or [t.shape for t in _flatten(self._static[0])] != [t.shape for t in _flatten(data)]:
-            self._static = self._allocate(data)  # another batch size compiles (and records) its own step, once
+        layout = ([t.shape for t in _flatten(data)], self.model.image_pad > 0)
+        if self._static is None or layout != self._layout:
+            # Another batch size compiles (and records) its own step, once; image_pad=0 draws no shifts.
+            self._static, self._layout = self._allocate(data), layout
             self._encoder_chunks = self._chunks(data.observations)
         batch, draws = self._static
         for static, value in zip(_flatten(batch), _flatten(data), strict=True):
@@ -322,7 +348,7 @@ class CapturedUpdate:
             use_graph = self.use_graph
             self.__init__(model, self.log_keys)  # type: ignore[misc]
             self.use_graph = use_graph
-        self.set_learning_rates()
+        self.set_values()
         with self._gathering():
             batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())
             return [self(next(batches), step % model.target_update_interval == 0) for step in range(gradient_steps)]
@@ -343,25 +369,43 @@ class CapturedUpdate:
         :return: the logged scalars of the step, ``(len(log_keys),)``, in ``log_keys`` order
         """
         if not self._lrs:
-            self.set_learning_rates()
+            self.set_values()
         batch, draws = self._load(data)
         states = self._group_states()
-        args = (self._params, self.model.log_ent_coef, states, self._configs(), batch, draws, self._lrs, update_target)
+        args = (
+            self._params,
+            self.model.log_ent_coef,
+            states,
+            self._configs(),
+            batch,
+            draws,
+            self._lrs,
+            self._values,
+            self._constants(),
+            update_target,
+        )
         if self.use_graph and not self._graph_failed:
             return self._replay(args)
         with th.no_grad():
             return self._step(*args)
 
+    def _constants(self) -> tuple[Any, ...]:
+        """The Python values of the model that the traced step reads as constants (a change traces and records it
+        anew): the augmentation's pad and the tanh correction's epsilon."""
+        return self.model.image_pad, self.model.actor.action_dist.epsilon
+
     def _replay(self, args: tuple[Any, ...]) -> th.Tensor:
-        """The CUDA path: after ``CUDA_GRAPH_WARMUP`` compiled runs of a variant of the step (the hyperparameters and
-        whether the target is updated), record it as a CUDA graph over the static tensors and replay it from then
-        on. New static buffers or optimiser state tensors (``optimizer.load_state_dict``) are at other addresses
-        than the graphs read: the graphs are then recorded again."""
+        """The CUDA path: after ``CUDA_GRAPH_WARMUP`` compiled runs of a variant of the step (the optimisers'
+        hyperparameters, the constants of :meth:`_constants` and whether the target is updated), record it as a CUDA
+        graph over the static tensors and replay it from then on. New static buffers or optimiser state tensors
+        (``optimizer.load_state_dict``) are at other addresses than the graphs read: the graphs are then recorded
+        again, after warm-up runs (which compile what the new tensors need compiled, outside the recording)."""
         addresses = [t.data_ptr() for t in _flatten(args)]
         if addresses != self._graph_addresses:
             self._graphs.clear()
+            self._runs.clear()
             self._graph_addresses = addresses
-        variant = (args[3], args[-1])
+        variant = args[3], args[-2], args[-1]
         if variant not in self._graphs:
             self._runs[variant] = self._runs.get(variant, 0) + 1
             if self._runs[variant] <= CUDA_GRAPH_WARMUP:
@@ -407,17 +451,21 @@ class CapturedUpdate:
         batch: ReplayBufferSamples,
         draws: _Draws,
         lrs: list[list[th.Tensor]],
+        values: _Values,
+        constants: tuple[Any, ...],
         update_target: bool,
     ) -> th.Tensor:
         """The eager step of ``VSimbaSAC._train_steps``, functionally: the same losses in the same order, the
-        optimisers stepped in place."""
+        optimisers stepped in place. What it reads of the model beyond its modules comes in ``values`` (tensors) and
+        ``constants`` (:meth:`_constants`), so that a CUDA graph of it replays what eager mode would compute."""
+        pad, epsilon = constants
         model = self.model
         policy, critic, actor = model.policy, model.critic, model.actor
         q_networks = critic.q_networks
         encoder = critic.features_extractor
-        observations = self._augment(batch.observations, draws.obs_shifts)
-        next_observations = self._augment(batch.next_observations, draws.next_obs_shifts)
-        discounts = batch.discounts if batch.discounts is not None else th.full_like(batch.rewards, model.gamma)
+        observations = _augment(batch.observations, draws.obs_shifts, pad)
+        next_observations = _augment(batch.next_observations, draws.next_obs_shifts, pad)
+        discounts = batch.discounts if batch.discounts is not None else values.gamma.expand_as(batch.rewards)
 
         encoder_params = {name: params[name] for name in self._encoder_names}
 
@@ -432,13 +480,13 @@ class CapturedUpdate:
         next_features = encode({}, next_observations)
 
         # 1. Actor, on detached features (or its own encoder's).
-        actor_alpha = alpha = th.exp(log_ent_coef) if log_ent_coef is not None else model.ent_coef_tensor
+        actor_alpha = alpha = th.exp(log_ent_coef) if log_ent_coef is not None else values.ent_coef
 
         def actor_loss(actor_params: dict[str, th.Tensor]) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
             current = {**params, **actor_params}
             actor_features = self._call(current, policy.actor_features, observations, features)
             mean, log_std = self._call(current, actor.dist_params, actor._own(actor_features))
-            actions, log_prob = squashed_gaussian(mean, log_std, draws.actor_noise, actor.action_dist.epsilon)
+            actions, log_prob = squashed_gaussian(mean, log_std, draws.actor_noise, epsilon)
             q_pi = self._call(current, q_networks.q_values, features, actions).min(dim=0).values
             return (actor_alpha * log_prob - q_pi).mean(), (log_prob, q_pi)
 
@@ -450,8 +498,8 @@ class CapturedUpdate:
         entropy = -log_prob.mean()
         logs = {}
         if log_ent_coef is not None and model.ent_coef_optimizer is not None:
-            ent_coef_loss = (th.exp(log_ent_coef) * (entropy - model.target_entropy)).sum()
-            grads = {"log_ent_coef": th.exp(log_ent_coef) * (entropy - model.target_entropy)}
+            ent_coef_loss = (th.exp(log_ent_coef) * (entropy - values.target_entropy)).sum()
+            grads = {"log_ent_coef": th.exp(log_ent_coef) * (entropy - values.target_entropy)}
             self._adam(2, grads, {"log_ent_coef": log_ent_coef}, states, configs, lrs)
             logs["ent_coef_loss"] = ent_coef_loss
             alpha = th.exp(log_ent_coef)
@@ -459,7 +507,7 @@ class CapturedUpdate:
         # 3. Critic and encoder, towards the target of the new actor and temperature.
         next_actor_features = self._call(params, policy.actor_features, next_observations, next_features)
         mean, log_std = self._call(params, actor.dist_params, actor._own(next_actor_features))
-        next_actions, next_log_prob = squashed_gaussian(mean, log_std, draws.target_noise, actor.action_dist.epsilon)
+        next_actions, next_log_prob = squashed_gaussian(mean, log_std, draws.target_noise, epsilon)
         sampled = (next_actions, next_log_prob)
         target = self._call(
             params, model._critic_target, next_features, batch.rewards, discounts, batch.dones, alpha, None, sampled
@@ -475,9 +523,9 @@ class CapturedUpdate:
 
         # 4. Target critic head.
         if update_target:
-            th._foreach_lerp_(
-                [params[name] for name in self._target_names], [params[name] for name in self._q_names], model.tau
-            )
+            targets = [params[name] for name in self._target_names]
+            # A weight per tensor: a tensor given as the one Scalar weight would be read to the host.
+            th._foreach_lerp_(targets, [params[name] for name in self._q_names], [values.tau] * len(targets))
 
         logs.update(
             actor_loss=actor_loss_value,
@@ -489,12 +537,6 @@ class CapturedUpdate:
         if q_networks.categorical:
             logs["target_clip_fraction"] = edge_mass(target)
         return th.stack([logs[key].reshape(()) for key in self.log_keys])
-
-    def _augment(self, observations: Any, shifts: dict[str, th.Tensor]) -> Any:
-        pad = self.model.image_pad
-        if isinstance(observations, dict):
-            return {k: shift_images(v, shifts[k] - pad) if k in shifts else v for k, v in observations.items()}
-        return shift_images(observations, shifts[""] - pad) if "" in shifts else observations
 
     def _adam(
         self,
@@ -608,6 +650,13 @@ def _initial_state(param: th.Tensor, group: dict[str, Any]) -> dict[str, th.Tens
     if group["amsgrad"]:
         state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
     return state
+
+
+def _augment(observations: Any, shifts: dict[str, th.Tensor], pad: int) -> Any:
+    """The random shift of the eager step, with the offsets drawn into ``shifts`` (in ``[0, 2 * pad]``, per key)."""
+    if isinstance(observations, dict):
+        return {k: shift_images(v, shifts[k] - pad) if k in shifts else v for k, v in observations.items()}
+    return shift_images(observations, shifts[""] - pad) if "" in shifts else observations
 
 
 def _split(observations: Any, chunks: int) -> list[Any]:

@@ -281,8 +281,9 @@ def test_frames_are_gathered_into_the_static_buffers():
 
 @th._dynamo.config.patch(debug_backend_override=AOT_EAGER)
 def test_traced_step_is_one_graph_without_recompiles():
-    """Dynamo traces the step whole (``fullgraph=True``: a graph break would raise), once: learning-rate changes
-    are tensor values; another batch size traces once more, and no more."""
+    """Dynamo traces the step whole (``fullgraph=True``: a graph break would raise), once: learning rates, ``tau``
+    and ``target_entropy`` are tensor values, changed without a trace; another batch size traces once more, and no
+    more."""
     counters = th._dynamo.utils.counters
 
     def make(compile: bool | str) -> VSimbaSAC:
@@ -301,6 +302,7 @@ def test_traced_step_is_one_graph_without_recompiles():
     assert_same_training(eager, captured)
     for _ in range(2):
         captured.train(gradient_steps=2, batch_size=4)
+        captured.tau, captured.target_entropy = 2 * captured.tau, captured.target_entropy + 1
     assert counters["stats"]["unique_graphs"] == graphs + 2
 
 
@@ -421,24 +423,47 @@ def test_saved_models_and_optimiser_states_are_those_of_eager_mode(tmp_path):
     assert_same_training(captured, to_eager)
 
 
-def test_cuda_graph_path_replays_static_tensors(monkeypatch):
-    """The CUDA-graph logic on a CPU, with a recording that replays the compiled step on the tensors it was recorded
-    with (as a CUDA graph reads the addresses it was recorded with): after the warm-up steps every step is a replay
-    of the static buffers, new optimiser state tensors (``load_state_dict``) are recorded anew, and the run is the
-    eager one."""
+def stand_in_graphs(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """``CapturedUpdate._record`` replaced by a stand-in for a CUDA graph, for the graph path on a CPU; returns the
+    timesteps at which it recorded.
+
+    It keeps what a CUDA graph keeps. It replays the step on the tensors it was recorded with: a graph reads their
+    addresses, so their contents are live but a tensor replaced since is not seen. And every Python value the step
+    read is frozen at the recording, as the kernels' scalar arguments are in a graph: for each replay, the attributes
+    of the model, of the ``CapturedUpdate``, of the policy's modules and of the action distribution are set back to
+    what they were when it recorded (and restored after it)."""
     recordings: list[int] = []
 
     def record(self: CapturedUpdate, args: tuple[Any, ...]) -> tuple[Any, th.Tensor]:
         recordings.append(self.model.num_timesteps)
+        objects = [self.model, self, self.model.actor.action_dist, *self.model.policy.modules()]
+        recorded = [(obj, dict(vars(obj))) for obj in objects]
         output = th.empty(len(self.log_keys))
 
         def replay() -> None:
-            with th.no_grad():
-                output.copy_(self._step(*args))
+            live = [(obj, dict(vars(obj))) for obj in objects]
+            try:
+                for obj, attributes in recorded:
+                    vars(obj).clear()
+                    vars(obj).update(attributes)
+                with th.no_grad():
+                    output.copy_(self._step(*args))
+            finally:
+                for obj, attributes in live:
+                    vars(obj).clear()
+                    vars(obj).update(attributes)
 
         return SimpleNamespace(replay=replay), output
 
     monkeypatch.setattr(CapturedUpdate, "_record", record)
+    return recordings
+
+
+def test_cuda_graph_path_replays_static_tensors(monkeypatch):
+    """The CUDA-graph logic on a CPU, with the stand-in graphs of :func:`stand_in_graphs`: after the warm-up steps
+    every step is a replay of the static buffers, new optimiser state tensors (``load_state_dict``) are recorded
+    anew after new warm-up steps, and the run is the eager one."""
+    recordings = stand_in_graphs(monkeypatch)
     settings = dict(target_update_interval=2, train_freq=2, gradient_steps=2)
     runs = []
     for compile in (False, "update"):  # one after the other: each run seeds torch's RNG when it is built
@@ -447,30 +472,67 @@ def test_cuda_graph_path_replays_static_tensors(monkeypatch):
             if compile:
                 model._captured.use_graph = True
             model.learn(LEARNING_STARTS + 8)
-            if compile:
-                assert len(recordings) == 2  # two variants of the step: with and without the target update
+            if compile:  # two variants of the step, with and without the target update, at the third train()
+                assert recordings == [LEARNING_STARTS + 6] * 2
             model.critic.optimizer.load_state_dict(copy.deepcopy(model.critic.optimizer.state_dict()))
+            model.learn(8, reset_num_timesteps=False)
+        runs.append(model)
+    assert recordings == [LEARNING_STARTS + 6] * 2 + [LEARNING_STARTS + 14] * 2  # new state tensors: recorded again
+    assert_same_training(*runs)
+
+
+def change_tau_and_target_entropy(model: VSimbaSAC) -> None:
+    model.tau, model.target_entropy = 0.5, 2.0
+
+
+def replace_fixed_ent_coef(model: VSimbaSAC) -> None:
+    model.ent_coef_tensor = th.tensor(0.5, device=model.device)
+
+
+def change_gamma(model: VSimbaSAC) -> None:
+    model.gamma = 0.5
+
+
+#: Values of the model that its gradient step reads, changed between ``train()`` calls: the settings, the changes.
+CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], None]]] = {
+    "tau and target_entropy": ({}, change_tau_and_target_entropy),
+    "a fixed ent_coef, replaced": (dict(ent_coef=0.05), replace_fixed_ent_coef),
+    "gamma, batches without discounts": (
+        dict(policy="MlpPolicy", env=lambda: gym.make("Pendulum-v1"), n_steps=1),
+        change_gamma,
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CHANGED_BETWEEN_CALLS))
+def test_values_changed_between_train_calls_reach_the_recorded_graphs(case, monkeypatch):
+    """A CUDA graph recorded before a change of ``tau``, ``target_entropy``, a fixed ``ent_coef`` (a new tensor) or
+    ``gamma`` (the discount of batches without n-step discounts) replays the step with the new values, as eager mode
+    uses them (:func:`stand_in_graphs` would replay the values it recorded)."""
+    settings, change = CHANGED_BETWEEN_CALLS[case]
+    recordings = stand_in_graphs(monkeypatch)
+    runs = []
+    for compile in (False, "update"):
+        with uncompiled():
+            model = tiny(compile, **settings)
+            if compile:
+                model._captured.use_graph = True
+            model.learn(LEARNING_STARTS + 4)  # two warm-up steps, then recorded and replayed
+            change(model)
             model.learn(4, reset_num_timesteps=False)
         runs.append(model)
-    assert len(recordings) == 4  # new state tensors: both variants recorded again
+    assert recordings == [LEARNING_STARTS + 3]  # every step after the change a replay
     assert_same_training(*runs)
 
 
 def test_an_input_normalisation_switched_in_place_is_traced_and_recorded_again(monkeypatch):
     """Moved to frames where its choice is blind (a paper env's colour frames, then the same env in gray), a model
     switches its input normalisation in place before its next update (the guards). The step traced and recorded as
-    CUDA graphs before computes the old one: it is traced and recorded again (the stand-in recording of
-    test_cuda_graph_path_replays_static_tensors), and the switched model trains as the eager one does."""
+    CUDA graphs before computes the old one: it is traced and recorded again (:func:`stand_in_graphs`), and the
+    switched model trains as the eager one does."""
     from test_input_normalization import Grayscale, paper_env
 
-    recordings: list[int] = []
-
-    def record(self: CapturedUpdate, args: tuple[Any, ...]) -> tuple[Any, th.Tensor]:
-        recordings.append(self.model.num_timesteps)
-        output = th.empty(len(self.log_keys))
-        return SimpleNamespace(replay=lambda: output.copy_(self._step(*args))), output
-
-    monkeypatch.setattr(CapturedUpdate, "_record", record)
+    recordings = stand_in_graphs(monkeypatch)
     runs = []
     for compile in (False, "update"):
         with uncompiled():

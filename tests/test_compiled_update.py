@@ -493,14 +493,22 @@ def change_gamma(model: VSimbaSAC) -> None:
     model.gamma = 0.5
 
 
-#: Values of the model that its gradient step reads, changed between ``train()`` calls: the settings, the changes.
-CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], None]]] = {
-    "tau and target_entropy": ({}, change_tau_and_target_entropy),
-    "a fixed ent_coef, replaced": (dict(ent_coef=0.05), replace_fixed_ent_coef),
+def change_image_pad(pad: int) -> Callable[[VSimbaSAC], None]:
+    return lambda model: setattr(model, "image_pad", pad)
+
+
+#: Values of the model that its gradient step reads, changed between ``train()`` calls: the settings, the change and
+#: the timesteps of the recordings (the values of tensors are replayed; the constants of the trace record anew).
+CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], None], list[int]]] = {
+    "tau and target_entropy": ({}, change_tau_and_target_entropy, [LEARNING_STARTS + 3]),
+    "a fixed ent_coef, replaced": (dict(ent_coef=0.05), replace_fixed_ent_coef, [LEARNING_STARTS + 3]),
     "gamma, batches without discounts": (
         dict(policy="MlpPolicy", env=lambda: gym.make("Pendulum-v1"), n_steps=1),
         change_gamma,
+        [LEARNING_STARTS + 3],
     ),
+    "image_pad": ({}, change_image_pad(2), [LEARNING_STARTS + 3, LEARNING_STARTS + 7]),
+    "image_pad=0": ({}, change_image_pad(0), [LEARNING_STARTS + 3, LEARNING_STARTS + 7]),
 }
 
 
@@ -508,8 +516,9 @@ CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], Non
 def test_values_changed_between_train_calls_reach_the_recorded_graphs(case, monkeypatch):
     """A CUDA graph recorded before a change of ``tau``, ``target_entropy``, a fixed ``ent_coef`` (a new tensor) or
     ``gamma`` (the discount of batches without n-step discounts) replays the step with the new values, as eager mode
-    uses them (:func:`stand_in_graphs` would replay the values it recorded)."""
-    settings, change = CHANGED_BETWEEN_CALLS[case]
+    uses them (:func:`stand_in_graphs` would replay the values it recorded); a new ``image_pad`` is recorded anew
+    after its warm-up steps."""
+    settings, change, recorded = CHANGED_BETWEEN_CALLS[case]
     recordings = stand_in_graphs(monkeypatch)
     runs = []
     for compile in (False, "update"):
@@ -521,7 +530,7 @@ def test_values_changed_between_train_calls_reach_the_recorded_graphs(case, monk
             change(model)
             model.learn(4, reset_num_timesteps=False)
         runs.append(model)
-    assert recordings == [LEARNING_STARTS + 3]  # every step after the change a replay
+    assert recordings == recorded  # the steps after the warm-up replays
     assert_same_training(*runs)
 
 

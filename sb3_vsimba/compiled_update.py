@@ -208,19 +208,21 @@ class CapturedUpdate:
 
     def _group_states(self) -> list[list[_GroupState]]:
         """Each optimiser's param groups with their state tensors, initialised as ``optimizer.step()`` would (the
-        same dtypes and devices, so that eager steps can follow captured ones)."""
+        same dtypes, so that eager steps can follow captured ones), the step counts on the parameters' device.
+
+        The param groups stay as the user built them, ``capturable`` included (they are saved with the model, and
+        eager Adam refuses ``capturable=True`` on a CPU): the step reads the counts on the device, as a CUDA graph
+        must, with the functional Adam in its capturable form, and eager Adam takes them there too."""
         states = []
         for optimizer in self._optimizers():
             groups = []
             for group in optimizer.param_groups:
-                if self._device.type == "cuda" and not (group["capturable"] or group["fused"]):
-                    # A CUDA graph reads the step counts on the device, as a capturable (or fused) Adam keeps them.
-                    group["capturable"] = True
                 for p in group["params"]:
-                    if not optimizer.state[p]:
-                        optimizer.state[p].update(_initial_state(p, group))
-                    elif group["capturable"] and optimizer.state[p]["step"].device != p.device:
-                        optimizer.state[p]["step"] = optimizer.state[p]["step"].to(p.device)
+                    param_state = optimizer.state[p]
+                    if not param_state:
+                        param_state.update(_initial_state(p, group))
+                    elif param_state["step"].device != p.device:  # a non-capturable group's count, on the host
+                        param_state["step"] = param_state["step"].to(p.device)
                 state = [optimizer.state[p] for p in group["params"]]
                 groups.append(
                     _GroupState(
@@ -639,11 +641,10 @@ def _fused_adam_fake(*args: Any) -> None:
 
 
 def _initial_state(param: th.Tensor, group: dict[str, Any]) -> dict[str, th.Tensor]:
-    """The state ``torch.optim.Adam._init_group`` gives a parameter at its first step."""
+    """The state ``torch.optim.Adam._init_group`` gives a parameter at its first step, the step count on the
+    parameter's device (where a capturable or fused group keeps it; another keeps it on the host)."""
     state = {
-        "step": th.zeros((), dtype=th.float32, device=param.device)
-        if group["capturable"] or group["fused"]
-        else th.tensor(0.0, dtype=th.get_default_dtype()),
+        "step": th.zeros((), dtype=th.float32 if group["fused"] else _scalar_dtype(), device=param.device),
         "exp_avg": th.zeros_like(param, memory_format=th.preserve_format),
         "exp_avg_sq": th.zeros_like(param, memory_format=th.preserve_format),
     }
@@ -657,6 +658,11 @@ def _augment(observations: Any, shifts: dict[str, th.Tensor], pad: int) -> Any:
     if isinstance(observations, dict):
         return {k: shift_images(v, shifts[k] - pad) if k in shifts else v for k, v in observations.items()}
     return shift_images(observations, shifts[""] - pad) if "" in shifts else observations
+
+
+def _scalar_dtype() -> th.dtype:
+    """The dtype of a non-fused Adam's step counts (``torch.optim``'s ``_get_scalar_dtype``)."""
+    return th.float64 if th.get_default_dtype() == th.float64 else th.float32
 
 
 def _split(observations: Any, chunks: int) -> list[Any]:

@@ -459,6 +459,40 @@ def stand_in_graphs(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     return recordings
 
 
+def settings_of(model: VSimbaSAC) -> list[list[dict[str, Any]]]:
+    """Each optimiser's param groups without their parameters."""
+    optimizers = [model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer]
+    return [[{k: v for k, v in group.items() if k != "params"} for group in o.param_groups] for o in optimizers]
+
+
+def test_the_graph_path_leaves_the_optimiser_groups_as_built(tmp_path, monkeypatch):
+    """The graph path (:func:`stand_in_graphs`) steps groups that are neither fused nor capturable (a foreach AdamW)
+    with the functional Adam in its capturable form and leaves the groups as they were built, so a model saved there
+    trains on in eager mode on a CPU. The control: a group made capturable, as the graph path did on CUDA before,
+    is saved so, and eager Adam refuses it on a CPU at the first step."""
+    stand_in_graphs(monkeypatch)
+    foreach = dict(policy_kwargs=dict(optimizer_kwargs=dict(weight_decay=1e-2, fused=False)))
+    with uncompiled():
+        model = tiny("update", **foreach)
+        model._captured.use_graph = True
+        built = settings_of(model)
+        model.learn(LEARNING_STARTS + 4)
+    assert model._captured._graphs and settings_of(model) == built
+    assert not any(group["capturable"] or group["fused"] for groups in built for group in groups)
+    env = RandomImageEnv(shape=FRAME)
+    for name, make_capturable in (("as built", False), ("capturable", True)):
+        if make_capturable:
+            for group in model.critic.optimizer.param_groups:
+                group["capturable"] = True
+        model.save(tmp_path / name)
+        loaded = VSimbaSAC.load(tmp_path / name, env=env, compile=False)
+        loaded.set_logger(configure(None, []))
+        loaded.replay_buffer = model.replay_buffer
+        with pytest.raises(AssertionError, match="capturable=True") if make_capturable else contextlib.nullcontext():
+            loaded.train(gradient_steps=2, batch_size=8)
+        assert loaded._n_updates == (4 if make_capturable else 6)
+
+
 def test_cuda_graph_path_replays_static_tensors(monkeypatch):
     """The CUDA-graph logic on a CPU, with the stand-in graphs of :func:`stand_in_graphs`: after the warm-up steps
     every step is a replay of the static buffers, new optimiser state tensors (``load_state_dict``) are recorded

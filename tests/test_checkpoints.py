@@ -507,23 +507,29 @@ CLI_ENV, CLI_RUN = "vsimba/dmc-cartpole-balance-v0", "vsimba-dmc-cartpole-balanc
 
 @pytest.mark.timeout(600)
 def test_cli_resume_continues_a_killed_run(tmp_path):
-    """``sb3-vsimba train --checkpoint-freq`` killed after its checkpoint, then ``--resume``: one run of -n steps."""
-    logs = tmp_path / "logs"
-    command = [sys.executable, "-m", "sb3_vsimba.cli", "train", "--env", CLI_ENV, "-n", "400", "-f", str(logs)]
+    """``sb3-vsimba train --checkpoint-freq --checkpoint-folder`` killed after its checkpoint, then ``--resume``: one
+    run of -n steps, its checkpoints in the folder given. Then ``--resume --without-replay`` from that checkpoint on
+    to more steps: the model goes on from it with an empty buffer."""
+    logs, folder = tmp_path / "logs", tmp_path / "elsewhere"
+    command = [sys.executable, "-m", "sb3_vsimba.cli", "train", "--env", CLI_ENV, "-f", str(logs)]
     command += ["--seed", "0", "--eval-freq", "100", "--eval-episodes", "1", "--num-threads", "1"]
     command += ["--env-kwargs", "action_repeat:8", "image_size:32", "--checkpoint-freq", "150", "--hyperparams"]
     command += ["buffer_size:1000", "learning_starts:300", "batch_size:8", f"policy_kwargs:dict(**{TINY_POLICY})"]
+    command += ["--checkpoint-folder", str(folder)]
     environment = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1", "PYTHONWARNINGS": "ignore"}
     log = tmp_path / "stderr.txt"
-    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=environment)
+    first = subprocess.Popen(
+        [*command, "-n", "400"], stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=environment
+    )
     first.log = log  # type: ignore[attr-defined]
     # Episodes are 125 agent steps: due at 150, the checkpoint waits for the episode end at 250.
     assert read_until(first, "Checkpoint", "at", "250", "steps:")
     kill(first)
     run = logs / "vsimba_sac" / f"{CLI_RUN}_1"
-    assert [c.num_timesteps for c in find_checkpoints(run / "checkpoints")] == [250]
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [250] and not (run / "checkpoints").exists()
 
-    subprocess.run([*command, "--resume", str(run)], check=True, env=environment, timeout=600, capture_output=True)
+    resume = [*command, "--resume", str(run)]
+    subprocess.run([*resume, "-n", "400"], check=True, env=environment, timeout=600, capture_output=True)
     assert not (logs / "vsimba_sac" / f"{CLI_RUN}_2").exists()
     model = VSimbaSAC.load(run / f"{CLI_RUN}.zip")
     assert model.num_timesteps == 400 and model._n_updates == 100
@@ -534,6 +540,17 @@ def test_cli_resume_continues_a_killed_run(tmp_path):
     first_monitor = np.genfromtxt(run / "0.monitor.csv", delimiter=",", skip_header=2, ndmin=2)
     resumed_monitor = np.genfromtxt(run / "monitor_resumed_at_250" / "0.monitor.csv", delimiter=",", skip_header=2)
     assert len(first_monitor) == 2 and resumed_monitor[1] == 125  # episodes 1-2, then 3 after the resume
+
+    warning = {**environment, "PYTHONWARNINGS": "default"}
+    again = subprocess.run(
+        [*resume, "-n", "500", "--without-replay"], env=warning, timeout=600, capture_output=True, text=True
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "without its replay buffer: the 250 transitions it held are lost" in again.stderr
+    model = VSimbaSAC.load(run / f"{CLI_RUN}.zip")
+    assert model.num_timesteps == 500 and model.learning_starts == 250 + 300 and model._n_updates == 0
+    with np.load(run / "evaluations.npz") as data:
+        np.testing.assert_array_equal(data["timesteps"], [100, 200, 300, 400, 500])
 
 
 # -- disk pre-flight ----------------------------------------------------------------------------------------------

@@ -6,6 +6,9 @@ run is mostly the start of its process. The grid, SIGKILL and overhead tests are
 """
 
 import contextlib
+import errno
+import fcntl
+import io
 import json
 import math
 import os
@@ -29,7 +32,7 @@ from sb3_vsimba.baselines import DrQv2Policy
 from sb3_vsimba.buffers import GPU_SHARE_ENV, estimate_memory
 from sb3_vsimba.cli import plot
 from sb3_vsimba.envs import PAPER_TASKS
-from sb3_vsimba.sweep import VARIANTS, RunSpec, engine, plan_runs, run_sweep, sweep_status
+from sb3_vsimba.sweep import VARIANTS, RunSpec, engine, keeper, plan_runs, run_sweep, sweep_status
 from sb3_vsimba.sweep.cli import sweep
 from sb3_vsimba.sweep.engine import RunFailed, train_environment, train_task
 from sb3_vsimba.sweep.grid import PROCESS_MARGIN, parse_bytes, parse_seeds, parse_tasks
@@ -186,6 +189,8 @@ def test_dry_run_prints_every_run_and_starts_nothing(tmp_path, capsys):
         (["--tasks", "dmc-cheetah-run", "--seeds", "4-0"], "the first seed must not exceed the last"),
         (["--tasks", "dmc-cheetah-run", "-f", "logs"], "-f cannot be passed to a sweep's runs"),
         (["--tasks", "dmc-cheetah-run", "--env", "vsimba/dmc-cheetah-run-v0"], "--env cannot be passed.*use --tasks"),
+        (["--tasks", "dmc-cheetah-run", "--checkpoint-folder", "c"], "--checkpoint-folder cannot be passed.*its own"),
+        (["--tasks", "dmc-cheetah-run", "--without-replay"], "--without-replay cannot be passed.*--without-replay`"),
         (["--tasks", "dmc-cheetah-run", "--hyperparams", "policy:DrQv2"], "Quote strings inside the value"),
         (["--tasks", "dmc-cheetah-run", "--address", "127.0.0.1:1"], "No Ray cluster answers at --address 127.0.0.1:1"),
         (
@@ -400,6 +405,71 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, ray_tmpdir, capsys
     assert "1 runs: 0 queued, 0 running, 1 done, 0 failed" in capsys.readouterr().out
 
 
+# The keeper: outcomes, the run folder's lock.
+
+
+def test_the_keeper_names_each_exit_of_a_train(tmp_path):
+    """What an attempt's exit status means for its run, against the cases one by one."""
+    run = _tiny_run(tmp_path / "sweep").to_dict()
+    run["attempt"] = 2
+    run_dir = Path(run["run_dir"])
+    final = run_dir / f"{run_dir.name.rsplit('_', 1)[0]}.zip"
+
+    def outcome(code: int, start: int | None = None) -> dict:
+        return keeper.outcome(code, run, start)
+
+    assert outcome(75)["state"] == outcome(-signal.SIGTERM)["state"] == outcome(-signal.SIGUSR1)["state"] == "preempted"
+    assert outcome(75)["progress"] is False  # no checkpoint yet
+    (run_dir / "checkpoints" / "checkpoint_130_steps").mkdir(parents=True)
+    (run_dir / "checkpoints" / "checkpoint_130_steps" / "manifest.json").write_text(json.dumps({"sequence": 0}))
+    assert outcome(75, None)["progress"] and outcome(75, 125)["progress"] and not outcome(75, 130)["progress"]
+    assert outcome(75)["checkpoint_steps"] == 130
+    assert outcome(1)["error"] == "attempt 2: train exited with code 1"
+    assert outcome(-signal.SIGKILL)["error"] == "attempt 2: train was killed by SIGKILL"
+    assert "ended without writing" in outcome(0)["error"]
+    model = VSimbaSAC("MlpPolicy", "Pendulum-v1", buffer_size=10, learning_starts=10)
+    model.learn(20)
+    model.save(final)
+    assert "at 20 of 300 agent steps (an interrupted train saves its model" in outcome(0)["error"]
+    model.num_timesteps = 300
+    model.save(final)
+    assert outcome(0) == {"state": "done", "error": None, "checkpoint_steps": 130, "progress": True}
+
+
+def test_the_keeper_waits_for_the_lock_and_goes_on_without_one_where_the_filesystem_has_none(tmp_path, monkeypatch):
+    log = io.BytesIO()
+    held = os.open(tmp_path / keeper.LOCK_FILE, os.O_RDWR | os.O_CREAT)
+    fcntl.flock(held, fcntl.LOCK_EX)  # the previous attempt's train
+    with pytest.raises(BlockingIOError):
+        keeper._lock(tmp_path / keeper.LOCK_FILE, log, timeout=0.5)
+    assert b"waiting for the previous attempt's train to exit" in log.getvalue()
+    with ThreadPoolExecutor(1) as pool:
+        waiting = pool.submit(keeper._lock, tmp_path / keeper.LOCK_FILE, log, 30)
+        time.sleep(0.5)
+        assert not waiting.done()
+        os.close(held)  # that train exits
+        os.close(waiting.result(timeout=10))
+
+    def no_locks(fd: int, operation: int) -> None:
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(keeper.fcntl, "flock", no_locks)
+    os.close(keeper._lock(tmp_path / keeper.LOCK_FILE, log, timeout=30))
+    assert b"has no file locks (No locks available): no lock held" in log.getvalue()
+
+
+def test_a_zombie_keeper_is_not_alive():
+    """A keeper that ended but is not reaped yet (its parent the driver, as a container's PID 1) counts as ended."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{child.pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z":
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert not keeper.alive(child.pid) and keeper.alive(os.getpid())
+    child.wait()
+    assert not keeper.alive(child.pid)
+
+
 # Preemption, interrupted runs, lost nodes, GPU shares.
 
 #: An environment variable that every process of a test's "job" inherits, as a cgroup holds a Slurm job's processes
@@ -609,6 +679,14 @@ def test_preemptions_before_any_new_checkpoint_count_as_stalled_and_stop_the_req
         state["state"] == "failed" and "preempted 3 times in a row without writing a new checkpoint" in state["error"]
     )
     assert "--max-stalled-preemptions (3)" in state["error"]
+
+    # The count is kept across invocations: a job requeued after each preemption starts such a run no more (and
+    # exits 1, failed, not 75, so it is not requeued again). No Ray starts for it.
+    write_json(run.folder / RUN_FILE, {**read_json(run.folder / RUN_FILE), "state": "preempted", "stalled": 3})
+    train_options = [*EVAL, "--checkpoint-freq", "100"]
+    result = run_sweep(TASKS[:1], ["0"], ["vsimba"], tmp_path / "sweep", 300, TINY[5:], TINY[1:4], train_options)
+    assert result.failed == [run.key] and not result.started
+    assert "not started again" in read_json(run.folder / RUN_FILE)["error"]
 
 
 @pytest.mark.slow

@@ -347,6 +347,13 @@ def run_sweep(
     result = SweepResult(storage, runs)
     storage.mkdir(parents=True, exist_ok=True)
     _record_grid(storage, runs, argv)
+    # A run's "stalled" count is kept across invocations: a job requeued after each preemption must not start a
+    # stalled run for ever.
+    for run in list(todo):
+        stalled = int(read_json(run.folder / RUN_FILE).get("stalled", 0))
+        if stalled >= max_stalled_preemptions:
+            update_state(run.folder, state="failed", error=_stalled_error(stalled, max_stalled_preemptions))
+            todo.remove(run)
     skipped = len(runs) - len(todo)
     if skipped:
         print(f"{skipped} of {len(runs)} runs have finished already ({DONE_FILE} in their folders): skipped")
@@ -355,10 +362,11 @@ def run_sweep(
         print(status_table(result.statuses))
         return result
     ray = _ray()
-    connect(address)
     pending: dict[Any, _Task] = {}
-    stop = _StopSignals()
+    stop = _StopSignals()  # before Ray starts: a signal while it starts stops the sweep too
     try:
+        connect(address)
+        stop.install()  # again: ray.init sets a SIGTERM handler of its own, which exits at once
         gpus = gpus_per_run if gpus_per_run is not None else float(ray.cluster_resources().get("GPU", 0) > 0)
         memories = {run.key: memory or run.replay_bytes + PROCESS_MARGIN for run in todo}
         check_resources(cpus_per_run, gpus, max(memories.values()))
@@ -381,13 +389,12 @@ def run_sweep(
                 state="queued",
                 attempts=0,
                 preemptions=0,
-                stalled=0,
                 error=None,
             )
             submit(run, max_failures)
             result.started.append(run.key)
         print(
-            f"Started {len(todo)} runs on Ray ({cpus_per_run:g} CPU, {gpus:g} GPU per run); status every "
+            f"Started {len(result.started)} runs on Ray ({cpus_per_run:g} CPU, {gpus:g} GPU per run); status every "
             f"{status_interval:g} s, `sb3-vsimba sweep --status {storage}` from another shell"
         )
         _drive(ray, pending, runs, status_interval, submit, stop, max_stalled_preemptions)
@@ -405,10 +412,12 @@ def run_sweep(
             "command (a requeued job) to continue them."
         )
     finally:
-        stop.restore()
-        ray.shutdown()
-    result.statuses = [run_status(run.to_dict()) for run in runs]
-    print(status_table(result.statuses))
+        try:
+            ray.shutdown()
+            result.statuses = [run_status(run.to_dict()) for run in runs]
+            print(status_table(result.statuses))
+        finally:
+            stop.restore()  # last: a late SIGTERM must not end the driver with Ray's status instead of its own
     return result
 
 
@@ -421,6 +430,13 @@ class _Task:
     attempts_before: int
 
 
+def _stalled_error(stalled: int, limit: int) -> str:
+    return (
+        f"preempted {stalled} times in a row without writing a new checkpoint (the signal came before training each "
+        f"time; see its train.log): it is not started again; raise --max-stalled-preemptions ({limit}) to try again"
+    )
+
+
 class _Preempted(Exception):
     """A preemption signal reached the driver."""
 
@@ -430,9 +446,16 @@ class _StopSignals:
 
     def __init__(self) -> None:
         self.received: str | None = None
-        self._previous = {}
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {signum: signal.signal(signum, self._handle) for signum in PREEMPTION_SIGNALS}
+        self._previous: dict[int, Any] = {}
+        self.install()
+
+    def install(self) -> None:
+        """Take over the signals (again), keeping the handlers they had first, to restore."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for signum in PREEMPTION_SIGNALS:
+            previous = signal.signal(signum, self._handle)
+            self._previous.setdefault(signum, previous)
 
     def _handle(self, signum: int, frame: Any) -> None:
         self.received = self.received or signal.Signals(signum).name
@@ -444,19 +467,16 @@ class _StopSignals:
 
 
 def _alive_here(state: dict[str, Any]) -> bool:
-    """Whether the keeper a run's state names still runs (``True`` when it runs on another host: not known)."""
+    """Whether the keeper a run's state names still runs (``True`` when it runs on another host: not known). A
+    keeper that ended as this process's child (the driver as a container's PID 1 adopts them) is reaped."""
     pid = state.get("keeper_pid")
     if pid is None:
         return False
     if state.get("host") != platform.node():
         return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    with contextlib.suppress(ChildProcessError):
+        os.waitpid(pid, os.WNOHANG)
+    return keeper.alive(pid)
 
 
 def _stop_runs(ray: Any, pending: dict[Any, _Task], state: str, timeout: float = STOP_TIMEOUT) -> None:
@@ -510,13 +530,7 @@ def _drive(
                 update_state(task.run.folder, state="failed", error=_short_error(error))
                 continue
             if outcome["preempted"] and outcome["stalled"] >= max_stalled:
-                update_state(
-                    task.run.folder,
-                    state="failed",
-                    error=f"preempted {outcome['stalled']} times in a row without writing a new checkpoint (the "
-                    "signal came before training each time; see its train.log): raise --max-stalled-preemptions "
-                    f"({max_stalled}) or run the sweep again",
-                )
+                update_state(task.run.folder, state="failed", error=_stalled_error(outcome["stalled"], max_stalled))
             elif outcome["preempted"]:
                 # The attempts of the task before its preempted one failed, each spending one of its retries.
                 failures = outcome["attempt"] - task.attempts_before - 1

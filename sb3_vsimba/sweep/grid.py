@@ -40,6 +40,9 @@ RESERVED_OPTIONS: dict[str, str] = {
     "-tb": "each run logs tensorboard into its own folder under --storage",
     "--tensorboard-log": "each run logs tensorboard into its own folder under --storage",
     "--resume": "the sweep resumes unfinished runs itself",
+    "--without-replay": "the sweep resumes unfinished runs itself; resume one damaged run with `sb3-vsimba train "
+    "... --resume RUN_DIR --without-replay`",
+    "--checkpoint-folder": "each run checkpoints into its own folder under --storage",
     "-i": "the sweep resumes unfinished runs itself",
     "--trained-agent": "the sweep resumes unfinished runs itself",
     "-optimize": "tune with `sb3-vsimba train -optimize` instead",

@@ -14,7 +14,8 @@ its checkpoint. So the task does not start ``train`` itself; it starts a keeper,
 - keeps one end of a socket whose other end the task holds: when the task goes (its worker died or was killed,
   the task was cancelled, the node's Ray stopped), the keeper sends the ``train`` ``SIGTERM``, so a run never
   trains on without a task and never dies with it before its checkpoint;
-- holds a lock on the run's folder while its ``train`` runs, so that a retry waits for the previous ``train``;
+- holds a lock on the run's folder (``flock``, shared with its ``train``) while its ``train`` runs, so that a retry
+  waits for the previous ``train`` (on a filesystem without locks it goes on without one, and says so in the log);
 - when the ``train`` exits, records the attempt's outcome in the run's state file (``preempted``, ``done`` with the
   completion marker, or ``queued`` with the error), whether or not the task is still there to read it, and sends
   it to the task if it is.
@@ -79,6 +80,22 @@ def update_json(path: Path, **fields: Any) -> dict[str, Any]:
     state = {**read_json(path), **fields}
     write_json(path, state)
     return state
+
+
+def alive(pid: int | None) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended but not yet reaped by its parent, does not)."""
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):  # no /proc (not Linux): kill(pid, 0) is all there is
+        return True
 
 
 def newest_checkpoint_steps(run_dir: Path) -> int | None:
@@ -149,8 +166,14 @@ def _say(log: Any, message: str) -> None:
     log.flush()
 
 
+#: ``flock`` errors of a filesystem that has no locks (a Lustre mount without ``flock``, NFS with ``nolock``).
+_NO_LOCKS = (errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP)
+
+
 def _lock(path: Path, log: Any, timeout: float) -> int:
-    """Take the run folder's lock, waiting (at most ``timeout`` s) for the previous attempt's ``train`` to exit."""
+    """Take the run folder's lock, waiting (at most ``timeout`` s) for the previous attempt's ``train`` to exit. On
+    a filesystem without locks, go on without, and say so in the log: a retry on another node may then start
+    before the previous attempt's ``train`` has written its checkpoint."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     deadline = time.monotonic() + timeout
     waiting = False
@@ -159,6 +182,9 @@ def _lock(path: Path, log: Any, timeout: float) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             return fd
         except OSError as error:
+            if error.errno in _NO_LOCKS:
+                _say(log, f"the run folder's filesystem has no file locks ({os.strerror(error.errno)}): no lock held")
+                return fd
             if error.errno not in (errno.EAGAIN, errno.EACCES) or time.monotonic() > deadline:
                 os.close(fd)
                 raise
@@ -244,6 +270,7 @@ def keep(spec: dict[str, Any], task: socket.socket) -> dict[str, Any]:
                 stdin=subprocess.DEVNULL,
                 stdout=log,
                 stderr=subprocess.STDOUT,
+                pass_fds=(lock,),  # the train holds the lock too: a keeper that dies first does not release it
                 preexec_fn=lambda: _child_setup(keeper),
             )
             update_json(

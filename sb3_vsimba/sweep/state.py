@@ -26,7 +26,13 @@ from typing import Any
 import numpy as np
 
 from sb3_vsimba.plots import SWEEP_RUN_FILE
-from sb3_vsimba.sweep.keeper import newest_checkpoint_steps, read_json, update_json, write_json  # noqa: F401 (re-exported)
+from sb3_vsimba.sweep.keeper import (  # noqa: F401 (write_json re-exported)
+    alive,
+    newest_checkpoint_steps,
+    read_json,
+    update_json,
+    write_json,
+)
 
 #: The grid of a sweep, in its storage folder.
 SWEEP_FILE = "sweep.json"
@@ -161,7 +167,7 @@ def run_status(run: dict[str, Any], now: float | None = None) -> RunStatus:
     if done:
         progress = Progress(run["n_timesteps"], progress.eval_env_steps, progress.eval_score, progress.eval_metric)
     name = "done" if done else state.get("state", "queued")
-    if name == "running" and state.get("host") == platform.node() and not _alive(state.get("pid")):
+    if name == "running" and state.get("host") == platform.node() and not alive(state.get("pid")):
         name = "stopped"  # its sweep was killed with it (no driver recorded the end)
     rate = eta = None
     if name == "running" and state.get("started_at"):
@@ -183,18 +189,6 @@ def run_status(run: dict[str, Any], now: float | None = None) -> RunStatus:
         rate=rate,
         error=None if done else state.get("error"),
     )
-
-
-def _alive(pid: int | None) -> bool:
-    if pid is None:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _duration(seconds: float | None) -> str:

@@ -20,17 +20,17 @@ glue eager. Here the step is one function of tensors that ``torch.compile`` trac
 - the random numbers (the shifts of the augmentation, the actor's and the target's Gaussian noise) are drawn before
   the call, by the same calls in the same order as the eager step draws them, into static input buffers. The captured
   step so sees the eager step's numbers: after a seeded run the two modes differ by float reassociation only;
-- the batch is copied into the same static buffers (with frames stored on the batches' device and no prefetching,
-  the buffer gathers the frames into them directly), and the logged scalars come back as one tensor, read with the
-  other ``train()`` values at its single host synchronisation;
+- the batch is copied into the same static buffers (with frames stored on the batches' device and no prefetch
+  thread, the buffer gathers the frames into them directly), and the logged scalars come back as one tensor, read
+  with the other ``train()`` values at its single host synchronisation;
 - on a CPU the encoder runs in equal batch chunks, half the eager encoder's (``VSimbaEncoder.cpu_chunk_bytes``):
   whole-batch maps are too large for the allocator to recycle, and their fresh pages cost a fifth of a step.
 
 On CUDA the same compiled step is then recorded once as a CUDA graph (``torch.cuda.CUDAGraph``, after two warm-up
 steps) and replayed: one graph launch per gradient step. Its inputs are the static buffers, the parameters and the
 optimiser states, whose addresses the graph keeps; the graph is recorded again when an optimiser's state tensors are
-replaced (``optimizer.load_state_dict``). Where recording fails, a warning says why and the compiled step runs
-without the graph.
+replaced (``optimizer.load_state_dict``). The recording waits for the prefetch thread's batch and captures in
+``thread_local`` mode; where it fails, a warning says why and the compiled step runs without the graph.
 
 Why ``torch.func`` and not compiled autograd (``torch._dynamo.config.compiled_autograd``): compiled autograd compiles
 each ``backward()`` into its own graph beside the forward graphs and cannot trace the fused optimiser steps, which
@@ -196,6 +196,7 @@ class CapturedUpdate:
         self._graphs: dict[tuple[Any, ...], tuple[th.cuda.CUDAGraph, th.Tensor]] = {}
         self._graph_addresses: list[int] = []
         self._graph_pool: Any = None
+        self._capture_stream: Any = None
         self._runs: dict[tuple[Any, ...], int] = {}
         self._graph_failed = False
 
@@ -351,15 +352,23 @@ class CapturedUpdate:
             self.__init__(model, self.log_keys)  # type: ignore[misc]
             self.use_graph = use_graph
         self.set_values()
-        with self._gathering():
+        with self._gathering(gradient_steps):
             batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())
             return [self(next(batches), step % model.target_update_interval == 0) for step in range(gradient_steps)]
 
-    def _gathering(self) -> contextlib.AbstractContextManager[None]:
+    def _gathering(self, gradient_steps: int) -> contextlib.AbstractContextManager[None]:
         """Frames stored as tensors are gathered straight into the static observation buffers (no copy of the
-        pixels); not while a background thread prefetches batches, which would write them during the step."""
+        pixels), unless a background thread prefetches the batches of this ``train()`` call (``prefetch`` with two
+        gradient steps or more), which would write them during the step.
+
+        :param gradient_steps: the gradient steps of the call
+        """
         buffer, static = self.model.replay_buffer, self.static_observations()
-        if isinstance(buffer, FrameStackReplayBuffer) and static is not None and not self.model.prefetch:
+        if (
+            isinstance(buffer, FrameStackReplayBuffer)
+            and static is not None
+            and not self.model.prefetches(gradient_steps)
+        ):
             return buffer.gathering_into(*static)
         return contextlib.nullcontext()
 
@@ -413,6 +422,7 @@ class CapturedUpdate:
             if self._runs[variant] <= CUDA_GRAPH_WARMUP:
                 with th.no_grad():
                     return self._step(*args)
+            self.model.wait_for_prefetch()  # no sampling beside the recording
             try:
                 self._graphs[variant] = self._record(args)
             except Exception as error:  # capture fails in several ways where an op cannot be recorded
@@ -430,12 +440,20 @@ class CapturedUpdate:
 
     def _record(self, args: tuple[Any, ...]) -> tuple[th.cuda.CUDAGraph, th.Tensor]:
         """Record the compiled step as a CUDA graph (nothing runs yet); the graphs share one memory pool, as they
-        never run at the same time."""
+        never run at the same time. The capture refuses what cannot be recorded in this thread only
+        (``capture_error_mode="thread_local"``); the prefetch thread, which :meth:`_replay` waits for, makes no call
+        during it."""
         if self._graph_pool is None:
-            self._graph_pool = th.cuda.graph_pool_handle()
+            self._graph_pool, self._capture_stream = th.cuda.graph_pool_handle(), th.cuda.Stream(self._device)
         graph = th.cuda.CUDAGraph()
-        with th.no_grad(), th.cuda.graph(graph, pool=self._graph_pool):
-            output = self._step(*args)
+        # The outer context gives the caller's stream back also where the capture fails to end (torch.cuda.graph
+        # then leaves its own stream current).
+        with th.cuda.stream(self._capture_stream), th.no_grad():
+            capture = th.cuda.graph(
+                graph, pool=self._graph_pool, stream=self._capture_stream, capture_error_mode="thread_local"
+            )
+            with capture:
+                output = self._step(*args)
         return graph, output
 
     # ------------------------------------------------------------------------------------------- the step

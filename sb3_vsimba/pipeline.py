@@ -24,7 +24,7 @@ import pathlib
 import warnings
 from collections import defaultdict
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Literal, TypeVar
 
 import torch as th
@@ -63,9 +63,12 @@ class PipelineMixin(OffPolicyAlgorithm):
 
     overlap_env: bool | Literal["auto"] = False
     prefetch: bool = False
+    #: The background thread's sampling of the next batch, while one runs (:meth:`wait_for_prefetch`).
+    _prefetching: Future[Any] | None = None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_prefetch_executor", "_overlap_reported", "_nothing_overlaps_env"]
+        excluded = ["_prefetch_executor", "_prefetching", "_overlap_reported", "_nothing_overlaps_env"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def overlaps_env_steps(self) -> bool:
         """
@@ -109,6 +112,22 @@ class PipelineMixin(OffPolicyAlgorithm):
 
     # ----------------------------------------------------------------------------------------------- prefetching
 
+    def prefetches(self, n_batches: int) -> bool:
+        """Whether :meth:`replay_batches` of ``n_batches`` samples in a background thread: with ``prefetch`` and at
+        least two batches (with one there is nothing to sample ahead).
+
+        :param n_batches: batches of the ``train()`` call
+        """
+        return bool(self.prefetch) and n_batches >= 2
+
+    def wait_for_prefetch(self) -> None:
+        """Wait until the batch that the background thread of :meth:`replay_batches` is sampling, if any, is sampled:
+        the thread then makes no call until the caller takes its next batch (``compile="update"`` records its CUDA
+        graph so, sharing the device with no other thread). Its error, if any, is raised when the batch is taken."""
+        future = getattr(self, "_prefetching", None)
+        if future is not None:
+            future.exception()
+
     def replay_batches(self, n_batches: int, batch_size: int, env: Any = None) -> Iterator[ReplayBufferSamples]:
         """
         The ``n_batches`` replay batches of one ``train()`` call, ``replay_buffer.sample(batch_size, env=env)`` each.
@@ -124,7 +143,7 @@ class PipelineMixin(OffPolicyAlgorithm):
         """
         buffer = self.replay_buffer
         assert buffer is not None
-        if not self.prefetch or n_batches < 2:
+        if not self.prefetches(n_batches):
             for _ in range(n_batches):
                 yield buffer.sample(batch_size, env=env)  # type: ignore[arg-type]
             return
@@ -144,11 +163,11 @@ class PipelineMixin(OffPolicyAlgorithm):
                 batch = buffer.sample(batch_size, env=env)  # type: ignore[arg-type]
                 return batch, stream.record_event()
 
-        future = executor.submit(sample)
+        future = self._prefetching = executor.submit(sample)
         try:
             for k in range(n_batches):
                 batch, sampled = future.result()
-                future = executor.submit(sample) if k + 1 < n_batches else None
+                future = self._prefetching = executor.submit(sample) if k + 1 < n_batches else None
                 if sampled is not None:
                     current = th.cuda.current_stream(self.device)
                     current.wait_event(sampled)
@@ -156,6 +175,7 @@ class PipelineMixin(OffPolicyAlgorithm):
                         tensor.record_stream(current)  # allocated on the prefetch stream, used on this one
                 yield batch
         finally:
+            self._prefetching = None
             if future is not None:  # the caller stopped early (an exception): let the sampling finish first
                 future.exception()
 

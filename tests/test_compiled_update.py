@@ -18,6 +18,8 @@ import math
 import os
 import subprocess
 import sys
+import threading
+import time
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -271,9 +273,31 @@ def test_frames_are_gathered_into_the_static_buffers():
         model = tiny("update", env=stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu"))
         model.learn(LEARNING_STARTS + 3)
     static = model._captured.static_observations()
-    with model._captured._gathering():
+    with model._captured._gathering(1):
         sampled = model.replay_buffer.sample(8)
     assert [sampled.observations.data_ptr(), sampled.next_observations.data_ptr()] == [t.data_ptr() for t in static]
+
+
+@pytest.mark.parametrize("train_freq", [1, 2])
+def test_frames_are_gathered_unless_a_thread_prefetches(train_freq, monkeypatch):
+    """With ``prefetch=True`` and one gradient step per ``train()`` call (the paper's setting), ``replay_batches``
+    runs no background thread, and the frames are gathered into the static buffers; with two gradient steps a
+    thread samples them ahead, into batches of their own that the step copies."""
+    with uncompiled():
+        stored = dict(env=stacked_env(), replay_buffer_kwargs=dict(storage_device="cpu"))
+        model = tiny("update", prefetch=True, train_freq=train_freq, **stored)
+        model.learn(LEARNING_STARTS + 2)  # the static buffers are allocated at the first step
+        sample, sampled = model.replay_buffer.sample, []
+
+        def recorded(*args: Any, **kwargs: Any) -> Any:
+            batch = sample(*args, **kwargs)
+            sampled.append(batch.observations.data_ptr())
+            return batch
+
+        monkeypatch.setattr(model.replay_buffer, "sample", recorded)
+        model.learn(4, reset_num_timesteps=False)
+    static = model._captured.static_observations()[0].data_ptr()
+    assert len(sampled) == 4 and all((pointer == static) == (train_freq == 1) for pointer in sampled)
 
 
 # --- one graph, on the compiler ------------------------------------------------------------------------------------
@@ -491,6 +515,56 @@ def test_the_graph_path_leaves_the_optimiser_groups_as_built(tmp_path, monkeypat
         with pytest.raises(AssertionError, match="capturable=True") if make_capturable else contextlib.nullcontext():
             loaded.train(gradient_steps=2, batch_size=8)
         assert loaded._n_updates == (4 if make_capturable else 6)
+
+
+def test_recording_waits_for_the_prefetch_and_a_failed_one_falls_back(monkeypatch):
+    """``CapturedUpdate._record`` itself, with ``torch.cuda``'s graph calls replaced by a capture that CUDA refuses:
+    it captures in ``capture_error_mode="thread_local"`` once the prefetch thread has sampled its batch (none is
+    being sampled beside it), and ``learn()`` goes on with a warning, the compiled step without graphs, as eager mode
+    trains."""
+    sampling, captures = threading.Event(), []
+
+    class RefusedCapture:
+        def __init__(self, graph: Any, pool: Any = None, stream: Any = None, capture_error_mode: str = "global"):
+            captures.append(dict(mode=capture_error_mode, sampling=sampling.is_set()))
+
+        def __enter__(self) -> None:
+            raise RuntimeError("CUDA error: operation not permitted when stream is capturing")
+
+        def __exit__(self, *args: Any) -> None:
+            return None
+
+    for name, stand_in in dict(
+        graph=RefusedCapture, CUDAGraph=object, graph_pool_handle=lambda: None, Stream=lambda device=None: None
+    ).items():
+        monkeypatch.setattr(th.cuda, name, stand_in)
+    monkeypatch.setattr(th.cuda, "stream", lambda stream: contextlib.nullcontext())
+    runs = []
+    for compile in (False, "update"):
+        with uncompiled():
+            model = tiny(compile, prefetch=True, train_freq=2)  # two gradient steps per call: prefetched
+            sample = model.replay_buffer.sample
+
+            def slow(*args: Any, _sample: Callable[..., Any] = sample, **kwargs: Any) -> Any:
+                if threading.current_thread() is threading.main_thread():
+                    return _sample(*args, **kwargs)
+                sampling.set()
+                time.sleep(0.2)
+                try:
+                    return _sample(*args, **kwargs)
+                finally:
+                    sampling.clear()
+
+            monkeypatch.setattr(model.replay_buffer, "sample", slow)
+            if compile:
+                model._captured.use_graph = True
+            refused = r"could not be recorded as a CUDA graph \(RuntimeError: CUDA error: operation not permitted"
+            with pytest.warns(UserWarning, match=refused) if compile else contextlib.nullcontext():
+                model.learn(LEARNING_STARTS + 8)
+        runs.append(model)
+    assert captures == [dict(mode="thread_local", sampling=False)]  # at the third step, then never again
+    assert runs[1]._captured._graph_failed and not runs[1]._captured._graphs
+    assert_same_training(*runs)
 
 
 def test_cuda_graph_path_replays_static_tensors(monkeypatch):

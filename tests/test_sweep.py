@@ -14,6 +14,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -456,6 +457,34 @@ def test_the_keeper_waits_for_the_lock_and_goes_on_without_one_where_the_filesys
     monkeypatch.setattr(keeper.fcntl, "flock", no_locks)
     os.close(keeper._lock(tmp_path / keeper.LOCK_FILE, log, timeout=30))
     assert b"has no file locks (No locks available): no lock held" in log.getvalue()
+
+
+def test_the_kubernetes_prestop_hook_of_the_docs_stops_the_trainers_and_waits_for_their_keepers(tmp_path):
+    """docs/guide/sweeps.md's preStop hook, as written there, in a PID namespace of its own (pkill and pgrep see its
+    processes only) with a stand-in trainer (exits 75 on SIGTERM) and keeper (exits 2 s later): the hook must send
+    the trainer SIGTERM, wait for the keeper, and not match its own shell."""
+    namespace = ["unshare", "--pid", "--fork", "--mount-proc"]
+    if shutil.which("unshare") is None or subprocess.run([*namespace, "true"]).returncode:
+        pytest.skip("no PID namespace here (unshare needs root): the hook would signal this machine's processes")
+    docs = (Path(__file__).parents[1] / "docs" / "guide" / "sweeps.md").read_text()
+    hook = json.loads(re.search(r"command: (\[\"sh\", \"-c\".*\])", docs).group(1))
+    trainer = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(75)); time.sleep(60)"
+    python = shlex.quote(sys.executable)
+    # A file, not `sh -c`: the script's text would be in that shell's command line, which the patterns match.
+    script = tmp_path / "pod.sh"
+    script.write_text(
+        f"{python} -c {shlex.quote(trainer)} sb3_vsimba.cli train & t=$!\n"
+        f"{python} -c 'import time; time.sleep(2)' sb3_vsimba/sweep/keeper.py & k=$!\n"
+        "sleep 0.5; start=$(date +%s)\n"
+        f'{shlex.join(hook)}; echo "hook $?"; end=$(date +%s)\n'
+        'wait $t; echo "trainer $?"\n'
+        "kill -0 $k 2>/dev/null || echo 'keeper gone'\n"
+        'echo "waited $((end - start))"\n'
+    )
+    done = subprocess.run([*namespace, "sh", str(script)], capture_output=True, text=True, timeout=60)
+    lines = done.stdout.splitlines()
+    assert lines[:3] == ["hook 0", "trainer 75", "keeper gone"], done.stdout + done.stderr
+    assert int(lines[3].split()[1]) >= 1, "the hook did not wait for the keeper"
 
 
 def test_a_zombie_keeper_is_not_alive():

@@ -1,5 +1,6 @@
 """The package's internal imports: nothing imports the command line (``sb3_vsimba.cli``), and no chain of imports
-returns to where it started, counting the imports inside functions and ``if __name__ == "__main__":`` blocks."""
+returns to where it started, counting the imports inside functions and ``if __name__ == "__main__":`` blocks (not
+those under ``if TYPE_CHECKING:``, which only a type checker runs)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,17 @@ def imported_modules(path: Path) -> dict[str, int]:
     name = module_name(path)
     package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
     found: dict[str, int] = {}
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    typing_only = {
+        id(inner)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+        for statement in node.body
+        for inner in ast.walk(statement)
+    }
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):

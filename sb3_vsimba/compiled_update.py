@@ -198,6 +198,8 @@ class CapturedUpdate:
         self._graph_pool: Any = None
         self._capture_stream: Any = None
         self._runs: dict[tuple[Any, ...], int] = {}
+        self._inputs: tuple[list[list[_GroupState]], tuple[Any, ...], tuple[Any, ...]] = ([], (), ())
+        self._check_addresses = True
         self._graph_failed = False
 
     # ------------------------------------------------------------------------------------------- inputs
@@ -351,10 +353,19 @@ class CapturedUpdate:
             use_graph = self.use_graph
             self.__init__(model, self.log_keys)  # type: ignore[misc]
             self.use_graph = use_graph
-        self.set_values()
+        self._prepare()
         with self._gathering(gradient_steps):
             batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())
             return [self(next(batches), step % model.target_update_interval == 0) for step in range(gradient_steps)]
+
+    def _prepare(self) -> None:
+        """What the steps of a ``train()`` call share, gathered once per call (between calls they may change, within
+        one nothing but the steps themselves touches them): the learning rates and values (:meth:`set_values`), the
+        optimisers' state tensors and settings, the constants of the trace; and the addresses that the CUDA graphs
+        read, checked at the call's first step (after the static buffers are allocated, if they are)."""
+        self.set_values()
+        self._inputs = (self._group_states(), self._configs(), self._constants())
+        self._check_addresses = True
 
     def _gathering(self, gradient_steps: int) -> contextlib.AbstractContextManager[None]:
         """Frames stored as tensors are gathered straight into the static observation buffers (no copy of the
@@ -373,26 +384,24 @@ class CapturedUpdate:
         return contextlib.nullcontext()
 
     def __call__(self, data: ReplayBufferSamples, update_target: bool) -> th.Tensor:
-        """Run one gradient step on ``data``.
+        """Run one gradient step on ``data``, within :meth:`train_steps` (or after :meth:`_prepare`).
 
         :param data: the replay batch
         :param update_target: lerp the target head this step (``target_update_interval``)
         :return: the logged scalars of the step, ``(len(log_keys),)``, in ``log_keys`` order
         """
-        if not self._lrs:
-            self.set_values()
         batch, draws = self._load(data)
-        states = self._group_states()
+        states, configs, constants = self._inputs
         args = (
             self._params,
             self.model.log_ent_coef,
             states,
-            self._configs(),
+            configs,
             batch,
             draws,
             self._lrs,
             self._values,
-            self._constants(),
+            constants,
             update_target,
         )
         if self.use_graph and not self._graph_failed:
@@ -411,11 +420,13 @@ class CapturedUpdate:
         graph over the static tensors and replay it from then on. New static buffers or optimiser state tensors
         (``optimizer.load_state_dict``) are at other addresses than the graphs read: the graphs are then recorded
         again, after warm-up runs (which compile what the new tensors need compiled, outside the recording)."""
-        addresses = [t.data_ptr() for t in _flatten(args)]
-        if addresses != self._graph_addresses:
-            self._graphs.clear()
-            self._runs.clear()
-            self._graph_addresses = addresses
+        if self._check_addresses:
+            self._check_addresses = False
+            addresses = [t.data_ptr() for t in _flatten(args)]
+            if addresses != self._graph_addresses:
+                self._graphs.clear()
+                self._runs.clear()
+                self._graph_addresses = addresses
         variant = args[3], args[-2], args[-1]
         if variant not in self._graphs:
             self._runs[variant] = self._runs.get(variant, 0) + 1

@@ -567,6 +567,27 @@ def test_recording_waits_for_the_prefetch_and_a_failed_one_falls_back(monkeypatc
     assert_same_training(*runs)
 
 
+def test_the_graph_path_gathers_its_inputs_once_per_train_call(monkeypatch):
+    """The optimisers' state tensors and settings, and the addresses the graphs read, are gathered once per
+    ``train()`` call, not at every gradient step (within a call only the steps touch them)."""
+    stand_in_graphs(monkeypatch)
+    calls: list[str] = []
+    for name in ("_group_states", "_configs"):
+        original = getattr(CapturedUpdate, name)
+        monkeypatch.setattr(CapturedUpdate, name, lambda self, _o=original, _n=name: calls.append(_n) or _o(self))
+    with uncompiled():
+        model = tiny("update")
+        model._captured.use_graph = True
+        model.learn(LEARNING_STARTS + 3)
+        calls.clear()
+        tensors = len(model._captured._graph_addresses)
+        data_ptr, reads = th.Tensor.data_ptr, []
+        monkeypatch.setattr(th.Tensor, "data_ptr", lambda self: reads.append(1) or data_ptr(self))
+        model.train(gradient_steps=4, batch_size=8)
+    assert calls == ["_group_states", "_configs"] and model._captured._graphs
+    assert len(reads) < tensors + 4 * 20  # one address per tensor, and the batch's own checks at every step
+
+
 def test_cuda_graph_path_replays_static_tensors(monkeypatch):
     """The CUDA-graph logic on a CPU, with the stand-in graphs of :func:`stand_in_graphs`: after the warm-up steps
     every step is a replay of the static buffers, new optimiser state tensors (``load_state_dict``) are recorded
@@ -605,6 +626,10 @@ def change_image_pad(pad: int) -> Callable[[VSimbaSAC], None]:
     return lambda model: setattr(model, "image_pad", pad)
 
 
+def change_betas(model: VSimbaSAC) -> None:
+    model.critic.optimizer.param_groups[0]["betas"] = (0.5, 0.9)
+
+
 #: Values of the model that its gradient step reads, changed between ``train()`` calls: the settings, the change and
 #: the timesteps of the recordings (the values of tensors are replayed; the constants of the trace record anew).
 CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], None], list[int]]] = {
@@ -617,6 +642,7 @@ CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], Non
     ),
     "image_pad": ({}, change_image_pad(2), [LEARNING_STARTS + 3, LEARNING_STARTS + 7]),
     "image_pad=0": ({}, change_image_pad(0), [LEARNING_STARTS + 3, LEARNING_STARTS + 7]),
+    "an optimiser's betas": ({}, change_betas, [LEARNING_STARTS + 3, LEARNING_STARTS + 7]),
 }
 
 
@@ -624,8 +650,8 @@ CHANGED_BETWEEN_CALLS: dict[str, tuple[dict[str, Any], Callable[[VSimbaSAC], Non
 def test_values_changed_between_train_calls_reach_the_recorded_graphs(case, monkeypatch):
     """A CUDA graph recorded before a change of ``tau``, ``target_entropy``, a fixed ``ent_coef`` (a new tensor) or
     ``gamma`` (the discount of batches without n-step discounts) replays the step with the new values, as eager mode
-    uses them (:func:`stand_in_graphs` would replay the values it recorded); a new ``image_pad`` is recorded anew
-    after its warm-up steps."""
+    uses them (:func:`stand_in_graphs` would replay the values it recorded); a new ``image_pad`` or optimiser setting
+    is recorded anew after its warm-up steps."""
     settings, change, recorded = CHANGED_BETWEEN_CALLS[case]
     recordings = stand_in_graphs(monkeypatch)
     runs = []

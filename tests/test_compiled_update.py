@@ -307,7 +307,8 @@ def test_frames_are_gathered_unless_a_thread_prefetches(train_freq, monkeypatch)
 def test_traced_step_is_one_graph_without_recompiles():
     """Dynamo traces the step whole (``fullgraph=True``: a graph break would raise), once: learning rates, ``tau``
     and ``target_entropy`` are tensor values, changed without a trace; another batch size traces once more, and no
-    more."""
+    more. The traced step (``aot_eager`` runs its graph as operators) reads the host once per ``train()`` call, as
+    :func:`assert_one_host_read` counts."""
     counters = th._dynamo.utils.counters
 
     def make(compile: bool | str) -> VSimbaSAC:
@@ -327,6 +328,7 @@ def test_traced_step_is_one_graph_without_recompiles():
     for _ in range(2):
         captured.train(gradient_steps=2, batch_size=4)
         captured.tau, captured.target_entropy = 2 * captured.tau, captured.target_entropy + 1
+    assert_one_host_read(lambda: captured.train(gradient_steps=8, batch_size=4))
     assert counters["stats"]["unique_graphs"] == graphs + 2
 
 
@@ -338,16 +340,12 @@ HOST_READS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int_
 SYNC_OPS = ("aten::_local_scalar_dense", "aten::item", "aten::is_nonzero", "aten::nonzero", "aten::unique")
 
 
-@pytest.mark.parametrize("compile", [False, True, "update"])
-@th._dynamo.config.patch(debug_backend_override=AOT_EAGER)
-def test_gradient_steps_do_not_synchronise(compile, monkeypatch):
-    """``train(gradient_steps=8)`` reads the host once, for its logged values (``.cpu().tolist()``), in every mode.
-    On a CPU no call waits, so what is counted is what would wait on a GPU: the tensor methods that read values and
-    the operators behind them, in Python or C++, in the compiled graphs too (``aot_eager`` runs them as operators)."""
-    with uncompiled() if compile == "update" else contextlib.nullcontext():
-        model = tiny(compile)
-        model.learn(LEARNING_STARTS + 2)  # compiled; the blindness check (every 10k updates) has run
-        calls: list[str] = []
+def assert_one_host_read(train: Callable[[], None]) -> None:
+    """``train`` reads the host once, for its logged values (``.cpu().tolist()``). On a CPU no call waits, so what
+    is counted is what would wait on a GPU: the tensor methods that read values and the operators behind them, in
+    Python or C++."""
+    calls: list[str] = []
+    with pytest.MonkeyPatch.context() as patch:
         for name in HOST_READS:
             original = getattr(th.Tensor, name)
 
@@ -355,11 +353,24 @@ def test_gradient_steps_do_not_synchronise(compile, monkeypatch):
                 calls.append(_name)
                 return _original(self, *args, **kwargs)
 
-            monkeypatch.setattr(th.Tensor, name, counted)
+            patch.setattr(th.Tensor, name, counted)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
-            model.train(gradient_steps=8, batch_size=8)
+            train()
     assert calls == ["cpu", "tolist"]
     assert [e.name for e in prof.events() if e.name in SYNC_OPS and not in_fused_adam(e)] == []
+
+
+@pytest.mark.parametrize("compile", [False, True, "update"])
+@th._dynamo.config.patch(debug_backend_override=AOT_EAGER)
+def test_gradient_steps_do_not_synchronise(compile):
+    """``train(gradient_steps=8)`` reads the host once (:func:`assert_one_host_read`) in every mode: with
+    ``compile=True`` in the compiled graphs too (``aot_eager`` runs them as operators); ``compile="update"`` runs its
+    step uncompiled here, the same operators in Python (traced, it is counted in
+    test_traced_step_is_one_graph_without_recompiles)."""
+    with uncompiled() if compile == "update" else contextlib.nullcontext():
+        model = tiny(compile)
+        model.learn(LEARNING_STARTS + 2)  # compiled; the blindness check (every 10k updates) has run
+        assert_one_host_read(lambda: model.train(gradient_steps=8, batch_size=8))
 
 
 def in_fused_adam(event: Any) -> bool:

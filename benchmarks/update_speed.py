@@ -70,9 +70,15 @@ class RandomFrames(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, seed: int = 0, episode_length: int = 500, frame: tuple[int, int, int] = FRAME):
+    def __init__(
+        self,
+        seed: int = 0,
+        episode_length: int = 500,
+        frame: tuple[int, int, int] = FRAME,
+        action_dim: int = ACTION_DIM,
+    ):
         self.observation_space = spaces.Box(0, 255, frame, np.uint8)
-        self.action_space = spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
+        self.action_space = spaces.Box(-1, 1, (action_dim,), np.float32)
         self.bank = np.random.default_rng(seed).integers(0, 256, (32, *frame), dtype=np.uint8)
         self.episode_length = episode_length
         self._t = 0
@@ -90,8 +96,9 @@ class RandomFrames(gym.Env):
         return self._frame(), float(self.np_random.normal()), False, self._t >= self.episode_length, {}
 
 
-def frame_stack_env(seed: int, frame: tuple[int, int, int] = FRAME) -> VecEnv:
-    return VecFrameStack(DummyVecEnv([lambda: RandomFrames(seed, frame=frame)]), N_STACK, channels_order="first")
+def frame_stack_env(seed: int, frame: tuple[int, int, int] = FRAME, action_dim: int = ACTION_DIM) -> VecEnv:
+    env = DummyVecEnv([lambda: RandomFrames(seed, frame=frame, action_dim=action_dim)])
+    return VecFrameStack(env, N_STACK, channels_order="first")
 
 
 def sb3_update(
@@ -102,13 +109,14 @@ def sb3_update(
     seed: int,
     batch_size: int = BATCH_SIZE,
     frame: tuple[int, int, int] = FRAME,
+    action_dim: int = ACTION_DIM,
     **kwargs: Any,
 ) -> tuple[SAC, Callable[[], None]]:
-    """A model whose replay buffer holds ``fill`` transitions of ``N_STACK`` stacked frames of shape ``frame``, and its
-    one-gradient-step update on ``batch_size`` of them."""
+    """A model whose replay buffer holds ``fill`` transitions of ``N_STACK`` stacked frames of shape ``frame`` with
+    ``action_dim``-d actions, and its one-gradient-step update on ``batch_size`` of them."""
     model = model_class(
         policy,
-        frame_stack_env(seed, frame),
+        frame_stack_env(seed, frame, action_dim),
         buffer_size=fill,
         learning_starts=fill,
         batch_size=batch_size,

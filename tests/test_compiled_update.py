@@ -16,6 +16,8 @@ import csv
 import importlib.util
 import math
 import os
+import re
+import signal
 import subprocess
 import sys
 import threading
@@ -740,8 +742,85 @@ def test_gpu_check_runs_on_a_cpu(tmp_path):
     assert (
         learned["paper_hours"] == "4.8" and "cartpole-swingup" in learned["mode"] and "compile=False" in learned["mode"]
     )
+    assert 3 <= float(learned["measured_s"]) < 10
+    assert re.fullmatch(
+        r"\d+ agent steps in 3 s, after \d+ s of set-up \(5 updates, compiling included\)", learned["note"]
+    )
     table = (tmp_path / "gpu_check.md").read_text()
     assert table in result.stdout and table.count("\n| updates |") == 3 and "\n| learn |" in table
+    assert re.search(r"gpu_check: \d+ s of the 420 s budget", result.stdout)
+
+
+def gpu_check_part(part: str, csv_path: Path, end: float, *args: str, driver: str = "") -> subprocess.Popen:
+    """``benchmarks/gpu_check.py PART --cpu`` in a process of its own, ``driver`` run first (to stand in for code)."""
+    code = f"import sys; sys.path.insert(0, {str(REPO / 'benchmarks')!r})\n{driver}\nimport gpu_check; gpu_check.main()"
+    command = [sys.executable, "-c", code, part, "--cpu", "--device", "cpu", "--threads", "1", "--csv", str(csv_path)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(
+        [*command, "--end", str(end), *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+
+
+def test_gpu_check_parts_stop_themselves_at_their_end(tmp_path):
+    """A part still busy at its end (here a mode whose build outlasts it, as a long compile would) stops itself
+    then, with a row for the mode it was in and one for each mode it did not reach."""
+    slow_build = (
+        "import time, update_speed\n"
+        "update_speed.sb3_update = lambda *args, **kwargs: time.sleep(300)"  # a build (a compile) longer than the part
+    )
+    csv_path, start = tmp_path / "rows.csv", time.time()
+    process = gpu_check_part("updates", csv_path, start + 12, driver=slow_build)
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == 3 and time.time() - start < 30, output
+    notes = {row["mode"]: row["note"] for row in csv.DictReader(csv_path.open())}
+    assert list(notes) == list(load_benchmark("gpu_check").MODES)
+    assert re.fullmatch(
+        r"stopped \(its time ended\) while building it, \d+ s into the mode: not measured", notes["eager"]
+    )
+    assert notes["compile=True"] == "not run: the part stopped before it (its time ended)" == notes['compile="update"']
+
+
+def test_gpu_check_learn_part_writes_its_window_at_sigterm(tmp_path):
+    """Stopped by SIGTERM (a timeout's) during its timed window, the learn part writes the env steps/s and hours per
+    1M env steps of the window so far, and says that it was stopped, before it exits."""
+    csv_path = tmp_path / "rows.csv"
+    asked = ("--learn-compile", "eager", "--seconds", "600")
+    process = gpu_check_part("learn", csv_path, time.time() + 120, *asked)
+    for line in process.stdout:  # the part ends itself by its end, so this loop ends
+        if line.startswith("learn: timing"):
+            break
+    time.sleep(3)
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 3, output
+    (row,) = csv.DictReader(csv_path.open())
+    env_steps = float(row["env_steps_per_s"])
+    assert 2.5 < float(row["measured_s"]) < 30 and env_steps > 0, row
+    assert float(row["hours_per_1M_env_steps"]) == pytest.approx(1e6 / env_steps / 3600, rel=1e-3)
+    assert "agent steps in" in row["note"] and "(of the 600 s asked: stopped, SIGTERM)" in row["note"]
+
+
+def test_gpu_check_clock_measures_its_window_until_the_end():
+    """The learn part's clock starts after the warm-up updates and ends learn() at its window or at its end,
+    whichever is first; the row says how long it measured, of what was asked."""
+    clock_class = load_benchmark("gpu_check").Clock
+    model = SimpleNamespace(_n_updates=0, num_timesteps=0)
+    clock = clock_class(warm=2, seconds=600, end=time.time() + 0.3, env_repeat=2)
+    assert clock.row()["note"].startswith("nothing measured: stopped (its time ended) before its random steps")
+    steps = 0
+    while clock.on_step(model):
+        model.num_timesteps += 1
+        model._n_updates = max(0, model.num_timesteps - 10)
+        steps += 1
+        time.sleep(0.001)
+    row = clock.row()
+    assert 0 < row["measured_s"] < 0.3 and row["env_steps_per_s"] == pytest.approx(2 * row["agent_steps_per_s"])
+    assert row["agent_steps_per_s"] == pytest.approx(clock.steps / clock.elapsed)
+    assert "(of the 600 s asked: stopped, its time ended)" in row["note"]
+    short = clock_class(warm=0, seconds=0.05, end=time.time() + 60)
+    while short.on_step(model):
+        model.num_timesteps += 1
+    assert short.elapsed >= 0.05 and "asked" not in short.row()["note"]
 
 
 @pytest.mark.slow

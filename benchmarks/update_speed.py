@@ -384,6 +384,19 @@ def report(times: dict[str, list[tuple[float, float]]], device: th.device, args:
         ratios = [f"a/{k} = {medians['a'][index] / medians[k][index]:.3f}" for k in medians if k != "a"]
         if "a" in medians and ratios:
             print(f"{what} time ratios: {', '.join(ratios)}")
+    if "a" in times and args.repeats > 1:
+        # The spread: the ratio within each round, where the load hit the variants of the round alike.
+        for key in (k for k in times if k != "a"):
+            per_round = sorted(
+                statistics.median(v[0] for v in times["a"][r * args.steps : (r + 1) * args.steps])
+                / statistics.median(v[0] for v in times[key][r * args.steps : (r + 1) * args.steps])
+                for r in range(args.repeats)
+            )
+            q1, _, q3 = statistics.quantiles(per_round, n=4) if len(per_round) > 2 else (per_round[0],) * 3
+            print(
+                f"wall a/{key} per round: median {statistics.median(per_round):.3f}, IQR {q1:.3f}-{q3:.3f}, "
+                f"range {per_round[0]:.3f}-{per_round[-1]:.3f} ({args.repeats} rounds)"
+            )
 
 
 if __name__ == "__main__":

@@ -193,6 +193,8 @@ class CapturedUpdate:
         self._lrs: list[list[th.Tensor]] = []
         dtype = next(model.actor.parameters()).dtype
         self._values = _Values(*(th.zeros((), dtype=dtype, device=self._device) for _ in _Values._fields))
+        #: The values last filled into ``_values`` and ``_lrs``, in :meth:`set_values`'s order.
+        self._filled: list[float] = []
         self._graphs: dict[tuple[Any, ...], tuple[th.cuda.CUDAGraph, th.Tensor]] = {}
         self._graph_addresses: list[int] = []
         self._graph_pool: Any = None
@@ -260,21 +262,24 @@ class CapturedUpdate:
 
     def set_values(self) -> None:
         """Copy the param groups' learning rates (set by SB3's schedule) and the model's values of :class:`_Values`
-        into the step's tensors: one fill each per ``train()`` call, no recompilation, no host read."""
+        into the step's tensors, at every ``train()`` call: no recompilation, no host read, and a fill only where the
+        value changed since the last (a fixed ``ent_coef`` is copied each time: it is a tensor)."""
         model, values = self.model, self._values
-        values.tau.fill_(model.tau)
-        values.target_entropy.fill_(float(model.target_entropy))
-        values.gamma.fill_(model.gamma)
-        if model.log_ent_coef is None:
-            values.ent_coef.copy_(model.ent_coef_tensor)
         optimizers = self._optimizers()
         if [len(o.param_groups) for o in optimizers] != [len(lrs) for lrs in self._lrs]:
             self._lrs = [
                 [th.zeros((), device=self._device) for _ in optimizer.param_groups] for optimizer in optimizers
             ]
-        for optimizer, lrs in zip(optimizers, self._lrs, strict=True):
-            for group, lr in zip(optimizer.param_groups, lrs, strict=True):
-                lr.fill_(group["lr"])
+            self._filled = []
+        tensors = [values.tau, values.target_entropy, values.gamma, *(lr for lrs in self._lrs for lr in lrs)]
+        wanted = [float(model.tau), float(model.target_entropy), float(model.gamma)]
+        wanted += [float(group["lr"]) for optimizer in optimizers for group in optimizer.param_groups]
+        for index, (tensor, value) in enumerate(zip(tensors, wanted, strict=True)):
+            if index >= len(self._filled) or self._filled[index] != value:
+                tensor.fill_(value)
+        self._filled = wanted
+        if model.log_ent_coef is None:
+            values.ent_coef.copy_(model.ent_coef_tensor)
 
     def _load(self, data: ReplayBufferSamples) -> tuple[ReplayBufferSamples, _Draws]:
         """The batch in the static input buffers, and this step's random numbers drawn into theirs, by the calls and

@@ -189,19 +189,24 @@ def test_the_fix_for_one_blind_key_of_several_is_a_dict_the_policy_accepts():
     assert fixed.logger.name_to_value["train/blind_pairs/gray"] == 0.0
 
 
-def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_periodically(monkeypatch):
-    """It runs at the start of a train() call, never inside the gradient steps (which make no host synchronisation
-    of their own), before update 1 and then every BLINDNESS_CHECK_INTERVAL updates; set_env checks again."""
-    monkeypatch.setattr(guards_module, "BLINDNESS_CHECK_INTERVAL", 5)
-    model = VSimbaSAC(
+def patch_model(buffer_size: int = 200) -> VSimbaSAC:
+    """A small model on the static-colour-patch env, updating from step 20."""
+    return VSimbaSAC(
         "CnnPolicy",
         CASES["static colour patch"](),
-        buffer_size=200,
+        buffer_size=buffer_size,
         batch_size=8,
         learning_starts=20,
         seed=0,
         policy_kwargs=SMALL,
     )
+
+
+def test_the_check_runs_outside_the_gradient_steps_before_the_first_update_and_periodically(monkeypatch):
+    """It runs at the start of a train() call, never inside the gradient steps (which make no host synchronisation
+    of their own), before update 1 and then every BLINDNESS_CHECK_INTERVAL updates; set_env checks again."""
+    monkeypatch.setattr(guards_module, "BLINDNESS_CHECK_INTERVAL", 5)
+    model = patch_model()
     in_steps, checked = [], []
     steps = model._train_steps
 
@@ -234,15 +239,7 @@ def test_a_resumed_model_keeps_its_schedule_and_a_moved_one_checks_again(tmp_pat
     class OtherSquare(GraySquare):
         pass
 
-    model = VSimbaSAC(
-        "CnnPolicy",
-        CASES["static colour patch"](),
-        buffer_size=200,
-        batch_size=8,
-        learning_starts=20,
-        seed=0,
-        policy_kwargs=SMALL,
-    )
+    model = patch_model()
     model.learn(22)
     model.save(tmp_path / "model")
     checked = []
@@ -390,15 +387,7 @@ def test_observations_that_never_change_are_named():
 def test_features_collapsed_after_the_input_normalisation_are_told_apart_from_a_blind_normalisation():
     """An encoder whose last LayerNorm has a zero scale gives every frame the same features although its input
     normalisation sees them: the warning points past the normalisation."""
-    model = VSimbaSAC(
-        "CnnPolicy",
-        CASES["static colour patch"](),
-        buffer_size=100,
-        batch_size=8,
-        learning_starts=20,
-        seed=0,
-        policy_kwargs=SMALL,
-    )
+    model = patch_model(buffer_size=100)
     with th.no_grad():
         model.policy.encoder.blocks[-1].out_norm.norm.weight.zero_()
     (message,) = learn_and_catch(model, 21)

@@ -93,6 +93,7 @@ def test_predict_channel_last_and_first():
     model = VSimbaSAC("CnnPolicy", env, **SMALL)
     assert isinstance(model.get_env(), VecTransposeImage)
     assert model.observation_space.shape == (9, 32, 32)
+    env.observation_space.seed(0)
     obs_last = np.stack([env.observation_space.sample() for _ in range(3)])
     obs_first = obs_last.transpose(0, 3, 1, 2)
     a_last, _ = model.predict(obs_last, deterministic=True)
@@ -100,7 +101,8 @@ def test_predict_channel_last_and_first():
     np.testing.assert_array_equal(a_last, a_first)
     single, _ = model.predict(obs_last[0], deterministic=True)
     assert single.shape == (2,)
-    np.testing.assert_allclose(single, a_last[0], rtol=1e-5, atol=1e-6)
+    # A batch of one takes other float32 convolution kernels than a batch of three (a few 1e-6 apart).
+    np.testing.assert_allclose(single, a_last[0], rtol=1e-4, atol=1e-5)
     assert np.all(np.abs(model.predict(obs_last)[0]) <= 1.0)
 
 

@@ -26,6 +26,7 @@ import argparse
 import math
 import time
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -39,18 +40,9 @@ from sb3_vsimba.guards import still_frames
 from sb3_vsimba.torch_layers import VSimbaEncoder
 
 MODES = ("channel", "shift", "frame", "shift-l2")
-GYM_PIXEL_ENVS = (
-    "InvertedPendulum-v5",
-    "InvertedDoublePendulum-v5",
-    "HalfCheetah-v5",
-    "Hopper-v5",
-    "Walker2d-v5",
-    "Ant-v5",
-    "Humanoid-v5",
-    "HumanoidStandup-v5",
-    "Reacher-v5",
-    "Pusher-v5",
-    "Swimmer-v5",
+#: Gymnasium's own MuJoCo tasks, rendered to pixels.
+GYM_PIXEL_ENVS = sorted(
+    env_id for env_id, spec in gym.registry.items() if env_id.endswith("-v5") and "envs.mujoco" in str(spec.entry_point)
 )
 PAPER = [task for tasks in PAPER_TASKS.values() for task in tasks]
 STEPS = 32

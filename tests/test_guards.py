@@ -422,18 +422,9 @@ def assert_no_false_alarm(model: VSimbaSAC) -> None:
     assert model.logger.name_to_value["train/blind_pairs"] == 0.0
 
 
-GYM_PIXEL_ENVS = (
-    "InvertedPendulum-v5",
-    "InvertedDoublePendulum-v5",
-    "HalfCheetah-v5",
-    "Hopper-v5",
-    "Walker2d-v5",
-    "Ant-v5",
-    "Humanoid-v5",
-    "HumanoidStandup-v5",
-    "Reacher-v5",
-    "Pusher-v5",
-    "Swimmer-v5",
+#: Gymnasium's own MuJoCo tasks, rendered to pixels.
+GYM_PIXEL_ENVS = sorted(
+    env_id for env_id, spec in gym.registry.items() if env_id.endswith("-v5") and "envs.mujoco" in str(spec.entry_point)
 )
 ALL_PAPER_TASKS = [task for tasks in PAPER_TASKS.values() for task in tasks]
 #: One task of each suite, and Pusher, whose frames are near-gray (99.9% of their pixels), in the default suite.

@@ -99,6 +99,12 @@ def make_model(env: VecEnv, **kwargs: Any) -> VSimbaSAC:
     return VSimbaSAC("CnnPolicy", env, gamma=0.9, **{**options, **kwargs})  # gamma: make_env's scaling discount
 
 
+def say(line: str) -> None:
+    """One line to stdout in one ``write`` (atomic on a pipe): the writer thread's lines and the loop's cannot
+    interleave within a line, as two threads' ``print`` calls can (text, then newline)."""
+    os.write(sys.stdout.fileno(), f"{line}\n".encode())
+
+
 class PausingCheckpoints(ResumableCheckpointCallback):
     """Prints each commit; the ``pause_at_commit``-th one sleeps between writing the files and renaming them."""
 
@@ -109,11 +115,11 @@ class PausingCheckpoints(ResumableCheckpointCallback):
 
     def _commit(self, tmp: Path, final: Path) -> None:
         self.commits += 1
-        print(f"committing {final.name}", flush=True)
+        say(f"committing {final.name}")
         if self.commits == self.pause_at_commit:
             time.sleep(600)
         super()._commit(tmp, final)
-        print(f"committed {final.name}", flush=True)  # the writer thread renamed it: complete
+        say(f"committed {final.name}")  # the writer thread renamed it: complete
 
 
 class PrintSteps(BaseCallback):
@@ -124,7 +130,7 @@ class PrintSteps(BaseCallback):
         self.pause_at = pause_at
 
     def _on_step(self) -> bool:
-        print(f"step {self.num_timesteps}", flush=True)
+        say(f"step {self.num_timesteps}")
         if self.num_timesteps == self.pause_at:
             time.sleep(600)
         return True

@@ -138,8 +138,11 @@ def _pendulums(cls: type[SubprocVecEnv]) -> SubprocVecEnv:
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGUSR1, signal.SIGINT], ids=lambda s: s.name)
 def test_signal_safe_workers_survive_the_job_wide_signals_that_kill_sb3_s_workers(signum):
     """A scheduler signals every process of a job: SB3's SubprocVecEnv workers die of it (the trainer then fails at
-    its next step), SignalSafeSubprocVecEnv's ignore it and step on until the trainer closes them."""
-    for cls, survives in ((SubprocVecEnv, False), (SignalSafeSubprocVecEnv, True)):
+    its next step), SignalSafeSubprocVecEnv's ignore it and step on until the trainer closes them. A shell without
+    job control starts a background job with SIGINT ignored, and SB3's workers inherit that: there they survive
+    SIGINT too."""
+    inherited_ignore = signum == signal.SIGINT and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    for cls, survives in ((SubprocVecEnv, inherited_ignore), (SignalSafeSubprocVecEnv, True)):
         venv = _pendulums(cls)
         venv.seed(0)
         venv.reset()

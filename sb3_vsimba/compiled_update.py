@@ -23,8 +23,9 @@ glue eager. Here the step is one function of tensors that ``torch.compile`` trac
 - the batch is copied into the same static buffers (with frames stored on the batches' device and no prefetch
   thread, the buffer gathers the frames into them directly), and the logged scalars come back as one tensor, read
   with the other ``train()`` values at its single host synchronisation;
-- on a CPU the encoder runs in equal batch chunks, half the eager encoder's (``VSimbaEncoder.cpu_chunk_bytes``):
-  whole-batch maps are too large for the allocator to recycle, and their fresh pages cost a fifth of a step.
+- where the eager encoder runs in batch chunks (on a CPU, ``VSimbaEncoder.cpu_chunk_bytes``), the compiled step runs
+  in equal chunks of half that size: whole-batch maps are too large for the allocator to recycle, and their fresh
+  pages cost a fifth of a step.
 
 On CUDA the same compiled step is then recorded once as a CUDA graph (``torch.cuda.CUDAGraph``, after two warm-up
 steps) and replayed: one graph launch per gradient step. Its inputs are the static buffers, the parameters and the
@@ -154,11 +155,6 @@ class _Draws(NamedTuple):
     target_noise: th.Tensor
 
 
-def _modules_of(root: nn.Module) -> tuple[tuple[str, int], ...]:
-    """Every module of ``root`` by name and identity: what the traced step and its CUDA graphs were made from."""
-    return tuple((name, id(module)) for name, module in root.named_modules())
-
-
 class CapturedUpdate:
     """One gradient step of a :class:`~sb3_vsimba.vsimba_sac.VSimbaSAC` (its ``_train_steps`` loop body) as one
     compiled function, with the optimisers stepped inside it (module docstring).
@@ -175,7 +171,6 @@ class CapturedUpdate:
         self.model = model
         self.log_keys = list(log_keys)
         self._root = _Root(model.policy)
-        self._modules = _modules_of(self._root)
         names = {id(p): name for name, p in self._root.named_parameters()}
         self._encoder_names = [names[id(p)] for p in model.critic.features_extractor.parameters()]
         self._q_names = [names[id(p)] for p in model.critic.q_networks.parameters()]
@@ -323,19 +318,27 @@ class CapturedUpdate:
         return batch, draws
 
     def _chunks(self, observations: Any) -> int:
-        """Equal batch chunks for the critic's encoder: on the CPU of at most half the samples of the eager encoder's
-        chunks (``VSimbaEncoder.cpu_chunk_bytes``: maps small enough for the allocator to recycle instead of mapping
-        fresh pages at every call; the compiled step was fastest with half of them: benchmarks/README.md), else 1."""
+        """Equal batch chunks for the critic's encoder: where the eager encoder runs in chunks (on a CPU,
+        ``VSimbaEncoder.cpu_chunk_bytes``: maps small enough for the allocator to recycle instead of mapping fresh
+        pages at every call), chunks of at most half its size (the faster of the two sizes measured,
+        benchmarks/README.md); else 1."""
         extractor = self.model.critic.features_extractor
         encoders = getattr(extractor, "encoders", {"": extractor})
         images = observations if isinstance(observations, dict) else {"": observations}
+        batch = next(_flatten(observations)).shape[0]
         sizes = [
-            max(1, encoder._chunk_size(images[key]) // 2)
+            encoder._chunk_size(images[key])
             for key, encoder in encoders.items()
             if isinstance(encoder, VSimbaEncoder) and key in images
         ]
-        batch = next(_flatten(observations)).shape[0]
-        return max([1] + [-(-batch // size) for size in sizes])
+        return max([1] + [-(-batch // max(1, size // 2)) for size in sizes if size < batch])
+
+    def modules_replaced(self) -> None:
+        """After a module of the policy was replaced in place (the guards' switch of an input normalisation, after
+        ``set_env`` or ``load``): trace and record the step anew, which would otherwise go on computing the old one."""
+        use_graph = self.use_graph
+        self.__init__(self.model, self.log_keys)  # type: ignore[misc]
+        self.use_graph = use_graph
 
     def static_observations(self) -> tuple[Any, Any] | None:
         """The static buffers of the observations and next observations (for a replay buffer that gathers into
@@ -352,12 +355,6 @@ class CapturedUpdate:
         :return: per step, the logged scalars (``log_keys``) as one tensor
         """
         model = self.model
-        if _modules_of(self._root) != self._modules:
-            # A module was replaced in place (the guards' switch of an input normalisation, after set_env or load):
-            # the traced step and its CUDA graphs would go on computing the old one.
-            use_graph = self.use_graph
-            self.__init__(model, self.log_keys)  # type: ignore[misc]
-            self.use_graph = use_graph
         self._prepare()
         with self._gathering(gradient_steps):
             batches = model.replay_batches(gradient_steps, batch_size, env=model._sampling_env())
@@ -587,26 +584,19 @@ class CapturedUpdate:
         torch.optim's functional Adam in its capturable form (no host reads), which the compiler fuses."""
         for state, config, lr in zip(states[index], configs[index], lrs[index], strict=True):
             beta1, beta2, weight_decay, eps, amsgrad, maximize, decoupled, fused = config
-            if fused:
-                fused_adam(
-                    [params[name] for name in state.params],
-                    [grads[name] for name in state.params],
-                    state.exp_avgs,
-                    state.exp_avg_sqs,
-                    state.max_exp_avg_sqs,
-                    state.steps,
-                    lr,
-                    [beta1, beta2, weight_decay, eps],
-                    [amsgrad, maximize, decoupled],
-                )
-                continue
-            adam(
+            tensors = (
                 [params[name] for name in state.params],
                 [grads[name] for name in state.params],
                 state.exp_avgs,
                 state.exp_avg_sqs,
                 state.max_exp_avg_sqs,
                 state.steps,
+            )
+            if fused:
+                fused_adam(*tensors, lr, [beta1, beta2, weight_decay, eps], [amsgrad, maximize, decoupled])
+                continue
+            adam(
+                *tensors,
                 foreach=True,
                 capturable=True,
                 amsgrad=amsgrad,
@@ -638,7 +628,7 @@ def fused_adam(
     operator the compiler calls in place. Written as a custom operator because the compiler traces neither
     ``torch.optim``'s fused path (disabled for it) nor the fused kernel with a tensor learning rate (no meta
     kernel); in the graph it is the eager kernel, so the update is the eager optimiser's, at its speed (on a CPU
-    the compiler's own code for the functional Adam took 20 times as long).
+    the compiler's own code for the functional Adam took about 150 ms per step on this CPU, the fused kernel a few).
 
     :param hyperparameters: ``[beta1, beta2, weight_decay, eps]``
     :param flags: ``[amsgrad, maximize, decoupled_weight_decay]``

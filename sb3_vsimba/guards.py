@@ -336,6 +336,8 @@ class InputNormalizationChoice:
         value = self._store({**modes, **switched})
         if built:
             model.policy.switch_input_normalization(value)
+            if model._captured is not None:
+                model._captured.modules_replaced()
         return True
 
 

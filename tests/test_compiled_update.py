@@ -225,6 +225,19 @@ def test_captured_step_is_the_eager_step(config):
     assert captured._captured._encoder_chunks == (3 if "chunks" in config else 1)
 
 
+def test_the_encoder_runs_in_chunks_only_where_the_eager_one_does():
+    """Chunks of half the eager encoder's size where it chunks the batch; one chunk where it runs the whole batch at
+    once: a batch within its chunk size, or chunks off (``cpu_chunk_bytes=0``, as on a GPU)."""
+    with uncompiled():
+        model = tiny("update", chunk_samples=4)
+    observations = th.zeros((8, *FRAME), dtype=th.uint8)
+    assert model._captured._chunks(observations) == 4
+    encoder = model.critic.features_extractor
+    for samples in (8, 0):
+        encoder.cpu_chunk_bytes = samples * encoder._largest_map * 4
+        assert model._captured._chunks(observations) == 1, samples
+
+
 def test_vector_observations_without_n_step_discounts():
     """MlpPolicy with SB3's ReplayBuffer (``n_steps=1``): batches without discounts (``gamma`` stands in)."""
     eager, captured = train_both(lambda compile: tiny(compile, "MlpPolicy", gym.make("Pendulum-v1"), n_steps=1), 6)

@@ -524,6 +524,34 @@ def test_a_checkpoint_that_cannot_be_read_for_a_moment_is_not_rotated_away_with_
     assert sorted((folder / store.CHUNK_DIR).iterdir()) == chunks
 
 
+def test_an_older_kept_checkpoint_that_cannot_be_read_for_a_moment_keeps_its_folder_and_chunks(tmp_path, monkeypatch):
+    """At the third commit (keep_last=2), the kept checkpoint at 40 cannot be read for a moment: rotation neither
+    deletes its folder nor the clean-up its chunks, and it is whole once it can be read again."""
+    from sb3_vsimba.checkpoints import callback as callback_module
+
+    folder = tmp_path / "checkpoints"
+    flaky, read_text, rotate = {"on": False}, Path.read_text, callback_module.rotate
+
+    def failing_read(path: Path, *args: Any, **kwargs: Any) -> str:
+        if flaky["on"] and path.parent.name == "checkpoint_40_steps":
+            raise OSError(errno.EIO, "Input/output error")
+        return read_text(path, *args, **kwargs)
+
+    def rotate_while_40_fails(save_path: Path, keep_last: int, newest: Any) -> Any:
+        flaky["on"] = newest.num_timesteps == 60
+        try:
+            return rotate(save_path, keep_last, newest)
+        finally:
+            flaky["on"] = False
+
+    monkeypatch.setattr(Path, "read_text", failing_read)
+    monkeypatch.setattr(callback_module, "rotate", rotate_while_40_fails)
+    model = make_model(make_env())
+    model.learn(61, callback=ResumableCheckpointCallback(20, folder, keep_last=2, episode_end_wait=0))
+    assert [c.num_timesteps for c in find_checkpoints(folder)] == [20, 40, 60]
+    assert read_replay_buffer(folder / "checkpoint_40_steps").pos == 40  # every chunk it names is there
+
+
 def test_missing_chunks_and_parity_files_are_rebuilt_when_training_starts(tmp_path):
     """A chunk or a parity file gone from a kept checkpoint halves its group's redundancy: it is rebuilt from the
     group, with a warning, when training starts on the folder, not only when a resume happens to read it."""

@@ -434,8 +434,11 @@ class ResumableCheckpointCallback(BaseCallback):
             if job.replay is not None:
                 self._store.committed(job.replay)
             self.last_checkpoint = job.final
-            kept = rotate(self.save_path, self.keep_last, Checkpoint(job.final, job.steps, manifest))
-            self._store.collect_garbage([checkpoint.manifest for checkpoint in kept])
+            rotate(self.save_path, self.keep_last, Checkpoint(job.final, job.steps, manifest))
+            # Against every folder left, not only the kept ones: a checkpoint the listing missed keeps its chunks.
+            manifests = readable_manifests(self.save_path)
+            if manifests is not None:
+                self._store.collect_garbage([*manifests, manifest])
             if self.verbose:
                 print(f"Checkpoint at {job.steps} steps: {job.final}")
         except BaseException as error:  # raised on the training thread by wait()

@@ -350,7 +350,8 @@ def _rename_out(path: Path) -> Path:
 def rotate(save_path: Path, keep_last: int, newest: Checkpoint) -> list[Checkpoint]:
     """Delete all but the ``keep_last`` complete checkpoints written last, and the incomplete or damaged ones
     written before the oldest of those; return the kept ones. ``newest``, the checkpoint just written, is always
-    kept, even if the listing misses it (a read of its folder that failed for a moment).
+    kept, even if the listing misses it (a read of its folder that failed for a moment); a folder whose manifest
+    cannot be read (an ``OSError``, perhaps for a moment) is left for a later rotation.
 
     The deleted folders are first renamed out and the folder fsync'ed, then removed: after a power cut an old name
     never comes back without its files (or, once the caller deletes the unused chunks, without its chunks).
@@ -371,7 +372,9 @@ def rotate(save_path: Path, keep_last: int, newest: Checkpoint) -> list[Checkpoi
                 continue
             try:
                 sequence = int(json.loads((path / MANIFEST).read_text()).get("sequence", -1))
-            except (OSError, ValueError, TypeError, AttributeError):
+            except OSError:
+                continue  # maybe a moment's failure (EIO, NFS): a later rotation decides
+            except (ValueError, TypeError, AttributeError):
                 sequence = -1
             if sequence < oldest_kept:
                 doomed.append(path)

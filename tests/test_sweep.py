@@ -16,6 +16,7 @@ import re
 import shlex
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -459,6 +460,39 @@ def test_the_keeper_waits_for_the_lock_and_goes_on_without_one_where_the_filesys
     assert b"has no file locks (No locks available): no lock held" in log.getvalue()
 
 
+def test_a_signal_while_the_keeper_waits_for_the_lock_starts_no_train(tmp_path):
+    """A job-wide SIGTERM reaches a keeper that still waits for the previous attempt's train: once it has the lock it
+    starts no train (which would only be stopped again) and says why."""
+    folder = tmp_path / "run"
+    folder.mkdir()
+    held = os.open(folder / keeper.LOCK_FILE, os.O_RDWR | os.O_CREAT)
+    fcntl.flock(held, fcntl.LOCK_EX)  # the previous attempt's train
+    spec = {"folder": str(folder), "state_file": str(folder / RUN_FILE), "log_file": str(folder / LOG_FILE)}
+    handlers = {
+        signum: signal.getsignal(signum) for signum in (*keeper.PREEMPTION_SIGNALS, signal.SIGINT, signal.SIGHUP)
+    }
+
+    def preempt_then_exit() -> None:
+        time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.2)
+        os.close(held)  # that train exits
+
+    ours, theirs = socket.socketpair()
+    try:
+        with ThreadPoolExecutor(1) as pool:
+            pool.submit(preempt_then_exit)
+            result = keeper.keep({**spec, "lock_timeout": 30}, theirs)
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        ours.close()
+        theirs.close()
+    assert result == {"state": "queued", "error": "SIGTERM arrived before its train started"}
+    log = (folder / LOG_FILE).read_text()
+    assert "SIGTERM arrived before the train started: nothing to do" in log and "=== attempt" not in log
+
+
 def test_the_kubernetes_prestop_hook_of_the_docs_stops_the_trainers_and_waits_for_their_keepers(tmp_path):
     """docs/guide/sweeps.md's preStop hook, as written there, in a PID namespace of its own (pkill and pgrep see its
     processes only) with a stand-in trainer (exits 75 on SIGTERM) and keeper (exits 2 s later): the hook must send
@@ -663,7 +697,7 @@ def test_an_interrupted_train_that_exits_0_is_retried_not_done(tmp_path, monkeyp
     assert not (run.folder / DONE_FILE).exists() and read_json(run.folder / RUN_FILE)["state"] == "queued"
 
 
-def test_preemptions_before_any_new_checkpoint_count_as_stalled_and_stop_the_requeue(tmp_path, monkeypatch):
+def test_preemptions_before_any_new_checkpoint_count_as_stalled_and_stop_the_requeue(tmp_path, monkeypatch, capsys):
     """A train preempted in its set-up (before the preemption handlers exist) writes no checkpoint: each such
     attempt counts one more stalled preemption in the run's state, and the driver fails the run at
     --max-stalled-preemptions instead of submitting it for ever; a preemption with a new checkpoint resets it."""
@@ -716,6 +750,8 @@ def test_preemptions_before_any_new_checkpoint_count_as_stalled_and_stop_the_req
     result = run_sweep(TASKS[:1], ["0"], ["vsimba"], tmp_path / "sweep", 300, TINY[5:], TINY[1:4], train_options)
     assert result.failed == [run.key] and not result.started
     assert "not started again" in read_json(run.folder / RUN_FILE)["error"]
+    output = capsys.readouterr().out
+    assert f"{run.key}: failed, preempted 3 times in a row" in output and "finished already" not in output
 
 
 @pytest.mark.slow

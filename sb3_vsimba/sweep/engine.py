@@ -349,14 +349,15 @@ def run_sweep(
     _record_grid(storage, runs, argv)
     # A run's "stalled" count is kept across invocations: a job requeued after each preemption must not start a
     # stalled run for ever.
+    finished = len(runs) - len(todo)
+    if finished:
+        print(f"{finished} of {len(runs)} runs have finished already ({DONE_FILE} in their folders): skipped")
     for run in list(todo):
         stalled = int(read_json(run.folder / RUN_FILE).get("stalled", 0))
         if stalled >= max_stalled_preemptions:
             update_state(run.folder, state="failed", error=_stalled_error(stalled, max_stalled_preemptions))
             todo.remove(run)
-    skipped = len(runs) - len(todo)
-    if skipped:
-        print(f"{skipped} of {len(runs)} runs have finished already ({DONE_FILE} in their folders): skipped")
+            print(f"{run.key}: failed, preempted {stalled} times in a row without a new checkpoint: not started")
     if not todo:
         result.statuses = [run_status(run.to_dict()) for run in runs]
         print(status_table(result.statuses))

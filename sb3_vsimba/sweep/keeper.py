@@ -260,9 +260,12 @@ def keep(spec: dict[str, Any], task: socket.socket) -> dict[str, Any]:
         folder.mkdir(parents=True, exist_ok=True)
         lock = _lock(folder / LOCK_FILE, log, spec.get("lock_timeout", LOCK_TIMEOUT))
         try:
-            if _gone(task):  # cancelled while this keeper waited for the lock: nothing to start
-                _say(log, "its Ray task is gone before the train started: nothing to do")
-                return {"state": "queued", "error": "the task was cancelled before its train started"}
+            # Cancelled or signalled while this keeper waited for the lock: a train started now would only be
+            # stopped again, at the cost of its start and a checkpoint.
+            if forwarded or _gone(task):
+                why = f"{signal.Signals(forwarded[0]).name} arrived" if forwarded else "its Ray task is gone"
+                _say(log, f"{why} before the train started: nothing to do")
+                return {"state": "queued", "error": f"{why} before its train started"}
             command, attempt, resumed_from = _command(spec, log)
             keeper = os.getpid()
             train = subprocess.Popen(
@@ -285,7 +288,7 @@ def keep(spec: dict[str, Any], task: socket.socket) -> dict[str, Any]:
                 start_steps=resumed_from or 0,
                 error=None,
             )
-            if forwarded:  # a signal before the train existed
+            if forwarded:  # a signal between the check above and the train's start
                 train.send_signal(forwarded[-1])
             task_gone = False
             while train.poll() is None:

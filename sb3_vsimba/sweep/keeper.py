@@ -166,7 +166,8 @@ def _say(log: Any, message: str) -> None:
     log.flush()
 
 
-#: ``flock`` errors of a filesystem that has no locks (a Lustre mount without ``flock``, NFS with ``nolock``).
+#: ``flock`` errors of a filesystem that has no locks (a Lustre mount without ``flock`` or ``localflock``; NFS with
+#: ``nolock`` raises none: its locks hold on one node only).
 _NO_LOCKS = (errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP)
 
 

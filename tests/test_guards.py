@@ -427,8 +427,12 @@ GYM_PIXEL_ENVS = sorted(
     env_id for env_id, spec in gym.registry.items() if env_id.endswith("-v5") and "envs.mujoco" in str(spec.entry_point)
 )
 ALL_PAPER_TASKS = [task for tasks in PAPER_TASKS.values() for task in tasks]
-#: One task of each suite, and Pusher, whose frames are near-gray (99.9% of their pixels), in the default suite.
+#: One task of each suite, in the default suite (with InvertedPendulum and Pusher, whose frames are near-gray).
 REPRESENTATIVE = ["vsimba/dmc-walker-run-v0", "vsimba/metaworld-assembly-v0", "vsimba/adroit-door-sparse-v0"]
+
+
+def test_the_false_alarm_tests_cover_the_envs_the_docs_name():
+    assert len(ALL_PAPER_TASKS) == 29 and len(GYM_PIXEL_ENVS) == 11, GYM_PIXEL_ENVS
 
 
 @pytest.mark.parametrize("task", REPRESENTATIVE)

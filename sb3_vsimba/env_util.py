@@ -2,6 +2,7 @@
 pipeline and Discount heuristic)."""
 
 import atexit
+import contextlib
 import signal
 import weakref
 from collections.abc import Callable, Mapping
@@ -18,6 +19,8 @@ from sb3_vsimba.vec_env import VecPaddedFrameStack, VecReturnScaling
 
 #: The signals that env worker processes ignore: the scheduler's preemption signals and the terminal's Ctrl-C.
 WORKER_IGNORED_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
+#: Seconds :meth:`SignalSafeSubprocVecEnv.close` waits for each worker to end before it kills it.
+CLOSE_TIMEOUT = 10.0
 
 
 class _IgnoringSignals:
@@ -60,6 +63,27 @@ class SignalSafeSubprocVecEnv(SubprocVecEnv):
             atexit.register(_close_at_exit)
             _OPEN.registered = True
         _OPEN.add(self)
+
+    def close(self) -> None:
+        """SB3's ``close`` without its two ways to hang, which matter here: these workers ignore ``SIGTERM``, so
+        nothing else would end them. SB3 first reads every worker's pending step reply (for ever, where a ``step``
+        interrupted by a signal or an error had read some already) and stops at the first dead worker (an env's
+        error) with the others still open. Here each worker is sent ``close`` (an unread reply does not matter),
+        waited for at most :data:`CLOSE_TIMEOUT` s, then killed."""
+        if self.closed:
+            return
+        for remote in self.remotes:
+            with contextlib.suppress(OSError):  # a worker that died already
+                remote.send(("close", None))
+        for process in self.processes:
+            process.join(CLOSE_TIMEOUT)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        for remote in self.remotes:
+            remote.close()
+        self.waiting = False
+        self.closed = True
 
 
 class _OpenEnvs(weakref.WeakSet):

@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import gymnasium as gym
@@ -160,6 +161,28 @@ def test_signal_safe_workers_survive_the_job_wide_signals_that_kill_sb3_s_worker
         else:
             for process in venv.processes:
                 process.join()
+
+
+@pytest.mark.parametrize("failure", ["a step half read", "a dead worker"])
+def test_close_ends_every_worker_after_a_failed_step(failure):
+    """SB3's close hangs for ever where a step was interrupted after some replies were read (it reads every reply
+    first), and stops at a dead worker with the others open; these workers ignore SIGTERM, so nothing else would
+    end them."""
+    venv = _pendulums(SignalSafeSubprocVecEnv)
+    venv.reset()
+    if failure == "a step half read":
+        venv.step_async(np.zeros((2, 1), dtype=np.float32))
+        venv.remotes[0].recv()  # then the signal, or an error, interrupted step_wait
+    else:
+        venv.processes[0].kill()
+        venv.processes[0].join()
+    closing = threading.Thread(target=venv.close, daemon=True)
+    closing.start()
+    closing.join(60)
+    alive = [process for process in venv.processes if process.is_alive()]
+    for process in alive:
+        process.kill()
+    assert not closing.is_alive() and not alive and venv.closed
 
 
 def test_an_open_signal_safe_env_does_not_hang_the_interpreter_s_exit():

@@ -524,6 +524,29 @@ def test_a_checkpoint_that_cannot_be_read_for_a_moment_is_not_rotated_away_with_
     assert sorted((folder / store.CHUNK_DIR).iterdir()) == chunks
 
 
+def test_without_replay_a_truncated_replay_file_stops_no_resume_and_other_damage_gets_no_such_advice(tmp_path):
+    """The replay's own files (the chunked buffer's state, or a full pickle) truncated in every kept checkpoint:
+    the checkpoints are incomplete with the replay, complete without it. A model.zip damaged in every one is not
+    something --without-replay mends, and the error does not offer it."""
+    train_run(tmp_path / "run", 170, stop_at=150)
+    folder = tmp_path / "run" / "checkpoints"
+    kept = find_checkpoints(folder)
+    for checkpoint in kept:
+        with open(checkpoint.path / store.REPLAY_STATE_FILE, "r+b") as file:
+            file.truncate(10)
+    assert find_checkpoints(folder, warn=False) == []
+    with pytest.warns(UserWarning, match="without its replay buffer: all its stored transitions are lost"):
+        model, _ = load_checkpoint(folder, make_env(), callback=make_callbacks(tmp_path / "run"), without_replay=True)
+    assert model.num_timesteps == kept[-1].num_timesteps and model.replay_buffer.size() == 0
+
+    train_run(tmp_path / "other", 170, stop_at=150)
+    for checkpoint in find_checkpoints(tmp_path / "other" / "checkpoints"):
+        _flip(checkpoint.path / "model.zip")
+    with pytest.warns(UserWarning, match="Skipping the damaged checkpoint"), pytest.raises(FileNotFoundError) as error:
+        load_checkpoint(tmp_path / "other" / "checkpoints", make_env())
+    assert "model.zip does not match" in str(error.value) and "--without-replay" not in str(error.value)
+
+
 def test_an_older_kept_checkpoint_that_cannot_be_read_for_a_moment_keeps_its_folder_and_chunks(tmp_path, monkeypatch):
     """At the third commit (keep_last=2), the kept checkpoint at 40 cannot be read for a moment: rotation neither
     deletes its folder nor the clean-up its chunks, and it is whole once it can be read again."""

@@ -33,6 +33,9 @@ TMP_PREFIX = ".tmp-"
 MANIFEST = "manifest.json"
 MODEL_FILE = "model.zip"
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+REPLAY_STATE_FILE = "replay_state.pkl"  # the chunked buffer's state (sb3_vsimba.checkpoints.store)
+#: The files of a checkpoint's replay buffer, beside its chunks.
+REPLAY_FILES = (REPLAY_BUFFER_FILE, REPLAY_STATE_FILE)
 VEC_NORMALIZE_FILE = "vecnormalize.pkl"  # rl-zoo's name for the same pickle
 STATE_FILE = "state.pkl"
 RETURNS_FILE = "vecnormalize_returns.npy"  # the per-env running returns, which VecNormalize does not pickle
@@ -211,7 +214,8 @@ def _check_manifest(path: Path, replay: bool = True) -> tuple[dict[str, Any] | N
 
     Complete: every listed file present with its size, and every replay chunk too, except at most one file of each
     parity group (:mod:`sb3_vsimba.checkpoints.store`), which the others rebuild when it is read; with
-    ``replay=False`` the chunks are not looked at. Checksums are verified when the files are read.
+    ``replay=False`` neither the chunks nor :data:`REPLAY_FILES` are looked at. Checksums are verified when the files
+    are read.
     """
     try:
         manifest = json.loads((path / MANIFEST).read_text())
@@ -224,6 +228,8 @@ def _check_manifest(path: Path, replay: bool = True) -> tuple[dict[str, Any] | N
     except (KeyError, TypeError, ValueError, AttributeError):
         return None, f"{MANIFEST} is malformed"
     for name, (file, size) in files.items():
+        if not replay and name in REPLAY_FILES:
+            continue
         problem = _file_problem(file, size)
         if problem:
             return None, f"{name} {problem}"

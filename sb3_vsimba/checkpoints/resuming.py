@@ -23,6 +23,8 @@ from sb3_vsimba.checkpoints.layout import (
     CHECKPOINT_PATTERN,
     MODEL_FILE,
     REPLAY_BUFFER_FILE,
+    REPLAY_FILES,
+    REPLAY_STATE_FILE,
     RETURNS_FILE,
     STATE_FILE,
     VEC_NORMALIZE_FILE,
@@ -32,7 +34,7 @@ from sb3_vsimba.checkpoints.layout import (
 )
 from sb3_vsimba.checkpoints.rng import episode_seeds, restart_episodes, set_rng_states
 from sb3_vsimba.checkpoints.store import (
-    REPLAY_STATE_FILE,
+    CHUNK_DIR,
     CorruptCheckpointError,
     read_replay_buffer,
     read_verified,
@@ -114,7 +116,7 @@ def load_checkpoint(
     :param without_replay: leave the replay buffer out (above)
     :return: the model and the checkpoint's saved state (``num_timesteps``, ``total_timesteps``, ...)
     """
-    skipped = []
+    skipped, replay_damaged = [], True
     for checkpoint in _candidates(Path(path), replay=not without_replay):
         try:
             return _load(checkpoint, env, callback, device, algorithm, custom_objects, without_replay)
@@ -125,8 +127,11 @@ def load_checkpoint(
                 stacklevel=2,
             )
             skipped.append(f"{checkpoint.path.name}: {error.file} {error.reason}")
+            replay_damaged &= error.file in REPLAY_FILES or error.file.startswith(f"{CHUNK_DIR}/")
     folder = Path(path) if not CHECKPOINT_PATTERN.match(Path(path).name) else Path(path).parent
-    way_on = "" if without_replay else ", resume without the replay buffer (`--resume RUN_DIR --without-replay`)"
+    way_on = ""
+    if replay_damaged and not without_replay:
+        way_on = ", resume without the replay buffer (`--resume RUN_DIR --without-replay`)"
     raise FileNotFoundError(
         f"No intact checkpoint in {folder}: every complete one is damaged ({'; '.join(skipped)}). Restore the "
         f"folder from a copy{way_on}, or start the run again without --resume."
@@ -157,8 +162,10 @@ def _load(
     """:func:`load_checkpoint` of one checkpoint; raises :class:`CorruptCheckpointError` before it changes the
     callbacks or the RNGs if a file or chunk differs from its size or checksum."""
     manifest = checkpoint.manifest
-    big = (REPLAY_BUFFER_FILE, REPLAY_STATE_FILE)  # verified as they are read
-    files = {name: read_verified(checkpoint.path, manifest, name) for name in manifest["files"] if name not in big}
+    # The replay files are verified as they are read.
+    files = {
+        name: read_verified(checkpoint.path, manifest, name) for name in manifest["files"] if name not in REPLAY_FILES
+    }
     state = pickle.loads(files[STATE_FILE])
     algorithm = algorithm or _import_algorithm(manifest["algorithm"])
     model = algorithm.load(io.BytesIO(files[MODEL_FILE]), env=env, device=device, custom_objects=custom_objects)

@@ -57,7 +57,7 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
 from sb3_vsimba.buffers import FrameStackReplayBuffer, PickledFrames
-from sb3_vsimba.checkpoints.layout import _fsync
+from sb3_vsimba.checkpoints.layout import REPLAY_STATE_FILE, _fsync
 
 CHUNK_DIR = "replay_chunks"
 #: New chunks of one array per parity file (0: no parity files, as checkpoints of layout 2 had none).
@@ -67,7 +67,6 @@ MIN_CHUNK_BYTES = 2**16
 #: The attribute of SB3's buffers that :func:`count_adds` keeps: ``[epoch, adds, pos, full, last action row]``, the
 #: epoch one more for each new count.
 ADDS_SEEN = "_checkpoint_adds_seen"
-REPLAY_STATE_FILE = "replay_state.pkl"
 #: Largest chunk file; a range of rows is split into chunks of at most this size.
 CHUNK_BYTES = 16 * 2**20
 #: An array whose rows to write take at most this many bytes is copied on the training thread (no wrap can race).

@@ -531,10 +531,9 @@ class CapturedUpdate:
         entropy = -log_prob.mean()
         logs = {}
         if log_ent_coef is not None and model.ent_coef_optimizer is not None:
-            ent_coef_loss = (th.exp(log_ent_coef) * (entropy - values.target_entropy)).sum()
-            grads = {"log_ent_coef": th.exp(log_ent_coef) * (entropy - values.target_entropy)}
-            self._adam(2, grads, {"log_ent_coef": log_ent_coef}, states, configs, lrs)
-            logs["ent_coef_loss"] = ent_coef_loss
+            gradient = th.exp(log_ent_coef) * (entropy - values.target_entropy)  # of the loss, its sum
+            self._adam(2, {"log_ent_coef": gradient}, {"log_ent_coef": log_ent_coef}, states, configs, lrs)
+            logs["ent_coef_loss"] = gradient.sum()
             alpha = th.exp(log_ent_coef)
 
         # 3. Critic and encoder, towards the target of the new actor and temperature.

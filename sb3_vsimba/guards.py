@@ -21,7 +21,6 @@ from __future__ import annotations
 import warnings
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -86,18 +85,17 @@ def describe_envs(env: VecEnv) -> list[tuple[str | None, str]]:
     """Per env of the VecEnv its registered id (``None``: none) and its gym wrappers and env class, outermost first
     (``"TimeLimit<OrderEnforcing<CartPoleEnv"``).
 
-    For envs in this process (``DummyVecEnv``) read from them. For envs in other processes (``SubprocVecEnv``
-    workers) read from each env's ``str()``, ``"<Wrapper<...<EnvClass<id>>...>"`` (gymnasium's, a string), not from
-    ``get_attr("spec")``: a spec is pickled to cross the pipe, and one that holds a wrapper's lambda
-    (``TransformReward(env, lambda r: ...)`` records it in the spec) cannot be, which ends the worker.
+    Read from each env's ``str()``, ``"<Wrapper<...<EnvClass<id>>...>"`` (gymnasium's), in this process for a
+    ``DummyVecEnv`` and in the workers for a ``SubprocVecEnv``, so that both give the same description. Not from the
+    envs' ``spec``: a wrapper's ``spec`` is a deep copy, and the one a ``TransformReward(env, lambda r: ...)`` records
+    cannot be pickled across a worker's pipe, which ends the worker.
 
     :param env: the model's VecEnv
     """
     base = env.unwrapped
-    if isinstance(base, DummyVecEnv):  # its envs live here: reading them costs nothing and races with nothing
-        return [(getattr(e.spec, "id", None), wrapper_chain(e)) for e in base.envs]
+    texts = [str(e) for e in base.envs] if isinstance(base, DummyVecEnv) else env.env_method("__str__")
     described = []
-    for text in env.env_method("__str__"):
+    for text in texts:
         parts = text.strip("<>").split("<")
         if len(parts) >= 2 and not parts[-1].endswith(" instance"):
             described.append((parts[-1], "<".join(parts[:-1])))
@@ -158,8 +156,8 @@ def still_frames(frames: th.Tensor, per_frame: int) -> th.Tensor:
 
 
 class EnvFacts:
-    """What the guards read of the model's env through ``get_attr`` (whether every env is a ``vsimba/`` env, and
-    :func:`env_signature`), read once per env: ``get_attr`` talks to ``SubprocVecEnv`` workers, which may be stepping
+    """What the guards read of the model's env (whether every env is a ``vsimba/`` env, and :func:`env_signature`),
+    read once per env: :func:`describe_envs` talks to ``SubprocVecEnv`` workers, which may be stepping
     while ``train()`` runs (``overlap_env``). ``VSimbaGuards`` reads them at set-up and on ``set_env``.
 
     :param model: the algorithm
@@ -339,15 +337,6 @@ class InputNormalizationChoice:
             if model._captured is not None:
                 model._captured.modules_replaced()
         return True
-
-
-def wrapper_chain(env: gym.Env) -> str:
-    """The classes of a gym env's wrappers, outermost first, and of the env they wrap: ``"A<B<Env"``."""
-    names = []
-    while isinstance(env, gym.Wrapper):
-        names.append(type(env).__qualname__)
-        env = env.env
-    return "<".join([*names, type(env).__qualname__])
 
 
 def env_signature(env: VecEnv | None) -> str | None:

@@ -310,15 +310,22 @@ def test_the_env_signature_names_the_gym_wrappers_in_and_out_of_process():
     def wrapped():
         return gym.wrappers.ClipAction(gym.make("Pendulum-v1"))
 
-    local = [env_signature(DummyVecEnv([make])) for make in (pendulum, wrapped, wrapped)]
+    class Local(gym.Wrapper):  # a class whose __qualname__ is not its __name__
+        pass
+
+    def wrapped_locally():
+        return Local(gym.make("Pendulum-v1"))
+
+    local = [env_signature(DummyVecEnv([make])) for make in (pendulum, wrapped, wrapped, wrapped_locally)]
     # TimeLimit's class may be rl-zoo's patched one (rl_zoo3.gym_patches, once rl-zoo is imported).
     assert local[0] != local[1] == local[2] and re.match(r"Pendulum-v1:ClipAction<\w*TimeLimit<", local[1])
+    assert local[3].startswith("Pendulum-v1:Local<")
     remote = []
-    for make in (pendulum, wrapped):
+    for make in (pendulum, wrapped, wrapped_locally):
         venv = SubprocVecEnv([make], start_method="fork")
         remote.append(env_signature(venv))
         venv.close()
-    assert remote == local[:2]
+    assert remote == [local[0], local[1], local[3]]
 
 
 def test_a_subprocess_env_whose_spec_cannot_be_pickled_trains():

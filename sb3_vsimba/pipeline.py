@@ -427,10 +427,11 @@ _Records = tuple[dict[str, Any], dict[str, int], dict[str, tuple[str, ...]]]
 
 
 def _close_dead_workers(workers: SubprocVecEnv) -> None:
-    """``SubprocVecEnv.close`` for workers of which some are gone: no result is awaited and nothing is sent."""
+    """``SubprocVecEnv.close`` for workers of which some are gone: no result is awaited and nothing is sent. The
+    live ones are killed: ``SignalSafeSubprocVecEnv``'s workers ignore ``SIGTERM``, and a join would wait for ever."""
     for process in workers.processes:
         if process.is_alive():
-            process.terminate()
+            process.kill()
         process.join()
     for remote in workers.remotes:
         remote.close()

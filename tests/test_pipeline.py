@@ -20,6 +20,7 @@ from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecFrameStack
 
 from sb3_vsimba import VSimbaSAC
+from sb3_vsimba.env_util import SignalSafeSubprocVecEnv
 from sb3_vsimba.errors import InvalidValueError
 
 TINY_POLICY = dict(critic_hidden_dim=32, critic_num_blocks=1, actor_hidden_dim=16, action_embed_dim=16)
@@ -328,10 +329,13 @@ class SlowPairingEnv(PairingEnv):
         return super().step(action)
 
 
-def test_workers_killed_with_an_interrupt_in_the_overlapped_update_leave_a_closable_env() -> None:
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("cls", [SubprocVecEnv, SignalSafeSubprocVecEnv])
+def test_workers_killed_with_an_interrupt_in_the_overlapped_update_leave_a_closable_env(cls) -> None:
     """Ctrl-C reaches the worker processes too: the step in flight has no result; the VecEnv is closed, and a later
-    close() (rl-zoo's, before it saves the interrupted model) does not fail on the dead workers' pipes."""
-    env = SubprocVecEnv([SlowPairingEnv], start_method="fork")
+    close() (rl-zoo's, before it saves the interrupted model) does not fail on the dead workers' pipes. A worker
+    left alive is ended, a signal-safe one (which ignores SIGTERM) too."""
+    env = cls([SlowPairingEnv, SlowPairingEnv], start_method="fork")
     model = VSimbaSAC("MlpPolicy", env, policy_kwargs=TINY_MLP, learning_starts=5, batch_size=4, seed=0)
     train = model.train
 
